@@ -1,0 +1,21 @@
+"""The virtual rig: a simulated D435 (colour + depth), projector and surface with
+ground truth. Public API::
+
+    from app.sim import VirtualRig, RigConfig, builtin, from_heightmap, from_callable
+    rig = VirtualRig("wavy")
+    rig.projector.show(image)        # ProjectorOutput seam
+    frames = rig.camera.read()       # FrameSource seam
+    rig.truth.depth_mm()             # ground truth
+"""
+
+from app.sim.board import SimBoard
+from app.sim.config import CameraNoise, DepthNoise, Lighting, RigConfig
+from app.sim.optics import SimCamera
+from app.sim.rig import GroundTruth, VirtualCamera, VirtualProjector, VirtualRig
+from app.sim.surfaces import BUILTIN_NAMES, Surface, builtin, from_callable, from_heightmap, load_surface
+
+__all__ = [
+    "BUILTIN_NAMES", "CameraNoise", "DepthNoise", "GroundTruth", "Lighting", "RigConfig", "SimBoard", "SimCamera",
+    "Surface", "VirtualCamera", "VirtualProjector", "VirtualRig", "builtin", "from_callable", "from_heightmap",
+    "load_surface",
+]

@@ -1,0 +1,222 @@
+"""Surfaces of the virtual rig: a base plane with a height field, and its albedo.
+
+Frame: the rig's ``world`` frame is the base plane, origin at the centre of the
+projector's footprint, z along the normal towards the devices; heights in mm.
+A surface is ``z = h(x, y)`` plus what the ray caster needs to be robust: the
+height range, a bound on the slope where one exists, and a march step that no
+feature of the surface is thinner than.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+HeightFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+AlbedoFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+BUILTIN_NAMES = ("plane", "wavy", "corner", "floor", "boxes")
+
+
+def constant_albedo(bgr=(0.8, 0.8, 0.8)) -> AlbedoFn:
+    c = np.asarray(bgr, dtype=np.float32)
+
+    def albedo(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return np.broadcast_to(c, x.shape + (3,)).astype(np.float32)
+
+    return albedo
+
+
+@dataclass
+class Surface:
+    """A height field ``z = h(x, y)`` (mm) over the base plane, with its albedo.
+
+    Attributes:
+        name: label used in reports.
+        height: vectorized ``h(x_mm, y_mm) -> z_mm``.
+        albedo: vectorized ``a(x_mm, y_mm) -> (..., 3)`` BGR reflectance in [0, 1].
+        z_range: (zmin, zmax) bound on h over the whole plane (mm).
+        max_slope: bound on |grad h| where h is Lipschitz, or None (step edges).
+        step_mm: march step of the ray caster; features thinner than this may be missed.
+    """
+
+    name: str
+    height: HeightFn
+    albedo: AlbedoFn
+    z_range: tuple[float, float]
+    max_slope: float | None = None
+    step_mm: float = 0.5
+
+    def h(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return np.asarray(self.height(x, y), dtype=np.float64)
+
+    def normal(self, x: np.ndarray, y: np.ndarray, eps: float = 0.02) -> np.ndarray:
+        """Unit normals (..., 3) by central differences. At a step edge the difference
+        spans the jump, which gives the (horizontal) normal of the vertical wall."""
+        hx = (self.h(x + eps, y) - self.h(x - eps, y)) / (2 * eps)
+        hy = (self.h(x, y + eps) - self.h(x, y - eps)) / (2 * eps)
+        n = np.stack([-hx, -hy, np.ones_like(hx)], axis=-1)
+        return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+
+# --- built-in surfaces -------------------------------------------------------------
+
+def _wavy_height(x, y):
+    # The paper's wavy wall: smooth waves of a few cm.
+    return 20.0 * np.sin(2 * np.pi * x / 170.0 + 0.4) + 7.0 * np.sin(2 * np.pi * y / 230.0 + 1.1)
+
+
+def _corner_height(x, y):
+    # Room corner: two planes at +-45 deg to the base meet at 90 deg along x = 25 mm.
+    return np.abs(x - 25.0) + 0.0 * y
+
+
+def _floor_height(x, y):
+    # Nearly planar, tilted by about 1.5 and 0.7 degrees, with a 0.3 mm unevenness.
+    return np.tan(np.radians(1.5)) * x + np.tan(np.radians(0.7)) * y + 0.3 * np.sin(2 * np.pi * (x + 0.3 * y) / 90.0)
+
+
+def _floor_albedo(x, y):
+    """Planks 110 mm wide along x, 3 mm dark gaps, per-plank colour and grain."""
+    width, gap = 110.0, 3.0
+    idx = np.floor(y / width)
+    frac = y - idx * width
+    rng_tone = np.sin(idx * 12.9898 + 78.233) * 43758.5453
+    tone = rng_tone - np.floor(rng_tone)  # deterministic per plank, in [0, 1)
+    grain = 0.06 * np.sin(2 * np.pi * x / 23.0 + 5 * tone + 0.8 * np.sin(2 * np.pi * x / 190.0 + idx))
+    base = 0.45 + 0.2 * tone + grain
+    b = 0.45 * base
+    g = 0.72 * base
+    r = 1.0 * base
+    in_gap = frac < gap
+    out = np.stack([b, g, r], axis=-1)
+    out[in_gap] = (0.04, 0.05, 0.06)
+    return np.clip(out, 0.0, 1.0).astype(np.float32)
+
+
+_BOXES = (
+    # (cx, cy, half_w, half_h, angle_deg, height_mm)
+    (-95.0, 25.0, 60.0, 45.0, 0.0, 60.0),
+    (95.0, -35.0, 40.0, 40.0, 20.0, 35.0),
+)
+
+
+def _boxes_masks(x, y):
+    for cx, cy, hw, hh, ang, height in _BOXES:
+        c, s = np.cos(np.radians(ang)), np.sin(np.radians(ang))
+        dx, dy = x - cx, y - cy
+        lx, ly = c * dx + s * dy, -s * dx + c * dy
+        yield (np.abs(lx) <= hw) & (np.abs(ly) <= hh), height
+
+
+def _boxes_height(x, y):
+    h = np.zeros(np.broadcast(x, y).shape)
+    for mask, height in _boxes_masks(x, y):
+        h = np.where(mask, np.maximum(h, height), h)
+    return h
+
+
+def _boxes_albedo(x, y):
+    out = np.empty(np.broadcast(x, y).shape + (3,), dtype=np.float32)
+    out[...] = (0.35, 0.42, 0.5)  # table, brownish grey (BGR)
+    colours = ((0.15, 0.35, 0.8), (0.7, 0.55, 0.2))
+    for (mask, _), col in zip(_boxes_masks(x, y), colours):
+        out[mask] = col
+    return out
+
+
+def builtin(name: str) -> Surface:
+    """One of the built-in surfaces: ``plane``, ``wavy``, ``corner``, ``floor``, ``boxes``."""
+    if name == "plane":
+        return Surface("plane", lambda x, y: np.zeros(np.broadcast(x, y).shape), constant_albedo((0.8, 0.8, 0.8)), (0.0, 0.0), 0.0)
+    if name == "wavy":
+        return Surface("wavy", _wavy_height, constant_albedo((0.74, 0.76, 0.78)), (-27.0, 27.0), 2 * np.pi * (20 / 170 + 7 / 230))
+    if name == "corner":
+        return Surface("corner", _corner_height, constant_albedo((0.72, 0.78, 0.8)), (0.0, 400.0), 1.0)
+    if name == "floor":
+        return Surface("floor", _floor_height, _floor_albedo, (-12.0, 12.0), 0.05)
+    if name == "boxes":
+        return Surface("boxes", _boxes_height, _boxes_albedo, (0.0, 60.0), None, 1.0)
+    raise ValueError(f"unknown surface {name!r}; built-in surfaces are {', '.join(BUILTIN_NAMES)}")
+
+
+def from_callable(fn: HeightFn, name: str = "callable", albedo: AlbedoFn | None = None,
+                  z_range: tuple[float, float] | None = None, max_slope: float | None = None,
+                  step_mm: float = 0.5, probe_extent_mm: float = 600.0) -> Surface:
+    """A surface from any vectorized ``h(x_mm, y_mm) -> z_mm``.
+
+    Without ``z_range`` the range is probed on a 0.5 mm grid over
+    ``+-probe_extent_mm`` and widened by 1 mm; pass it when the function has
+    features the probe could miss.
+    """
+    if z_range is None:
+        g = np.arange(-probe_extent_mm, probe_extent_mm + 0.25, 0.5)
+        X, Y = np.meshgrid(g, g[::4])
+        z = np.asarray(fn(X, Y), dtype=np.float64)
+        if not np.all(np.isfinite(z)):
+            raise ValueError(f"surface {name!r}: the height function returned NaN or inf")
+        z_range = (float(z.min()) - 1.0, float(z.max()) + 1.0)
+    return Surface(name, fn, albedo or constant_albedo(), z_range, max_slope, step_mm)
+
+
+def from_heightmap(heights: np.ndarray, spacing_mm: float, name: str = "heightmap",
+                   albedo: AlbedoFn | None = None) -> Surface:
+    """A surface from a 2-D height map (mm) on a regular grid of ``spacing_mm``.
+
+    Rows run along y and columns along x; the map's centre sits at the world
+    origin (the footprint's centre); heights are interpolated bilinearly and the
+    base plane continues at height 0 beyond the map's edge.
+    """
+    H = np.asarray(heights, dtype=np.float64)
+    if H.ndim != 2 or min(H.shape) < 2:
+        raise ValueError(f"height map must be a 2-D array of at least 2x2, got shape {H.shape}")
+    if not np.all(np.isfinite(H)):
+        raise ValueError("height map contains NaN or inf")
+    if not spacing_mm > 0:
+        raise ValueError(f"height map spacing must be positive, got {spacing_mm}")
+    rows, cols = H.shape
+    x0 = -(cols - 1) / 2 * spacing_mm
+    y0 = -(rows - 1) / 2 * spacing_mm
+    Hp = np.pad(H, 1)  # zero border: the base plane beyond the edge
+
+    def height(x, y):
+        fx = (np.asarray(x) - x0) / spacing_mm + 1.0
+        fy = (np.asarray(y) - y0) / spacing_mm + 1.0
+        inside = (fx >= 0) & (fx <= cols + 1) & (fy >= 0) & (fy <= rows + 1)
+        fxc = np.clip(fx, 0, cols + 1 - 1e-9)
+        fyc = np.clip(fy, 0, rows + 1 - 1e-9)
+        i, j = np.floor(fyc).astype(np.intp), np.floor(fxc).astype(np.intp)
+        i1, j1 = np.minimum(i + 1, rows + 1), np.minimum(j + 1, cols + 1)
+        ty, tx = fyc - i, fxc - j
+        z = (Hp[i, j] * (1 - tx) * (1 - ty) + Hp[i, j1] * tx * (1 - ty)
+             + Hp[i1, j] * (1 - tx) * ty + Hp[i1, j1] * tx * ty)
+        return np.where(inside, z, 0.0)
+
+    # slope bound of the map's interior; the step down to the base plane at the map's
+    # edge is found by the march (a ray skimming that edge by less than step_mm may miss it)
+    gy = np.abs(np.diff(H, axis=0)).max() / spacing_mm
+    gx = np.abs(np.diff(H, axis=1)).max() / spacing_mm
+    z_range = (min(0.0, float(H.min())) - 0.5, max(0.0, float(H.max())) + 0.5)
+    return Surface(name, height, albedo or constant_albedo(), z_range, float(np.hypot(gx, gy)),
+                   step_mm=min(0.5, spacing_mm / 2))
+
+
+def load_surface(spec: str, spacing_mm: float | None = None) -> Surface:
+    """A built-in name, or a ``.npy`` height-map file (needs ``spacing_mm``)."""
+    if spec in BUILTIN_NAMES:
+        return builtin(spec)
+    path = Path(spec)
+    if path.suffix.lower() == ".npy":
+        if not path.is_file():
+            raise ValueError(f"height map file not found: {path}")
+        if spacing_mm is None:
+            raise ValueError(f"height map {path.name}: give its grid spacing in mm (--spacing MM)")
+        try:
+            H = np.load(path, allow_pickle=False)
+        except Exception as exc:  # noqa: BLE001 - any unreadable file gets one clear message
+            raise ValueError(f"cannot read height map {path}: {exc}") from None
+        return from_heightmap(H, spacing_mm, name=path.stem)
+    raise ValueError(f"unknown surface {spec!r}: use one of {', '.join(BUILTIN_NAMES)} or a .npy height map")

@@ -1,0 +1,47 @@
+"""Pictures for people: false-colour depth with a colour bar, test patterns."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def depth_false_colour(depth_mm: np.ndarray, lo_mm: float | None = None, hi_mm: float | None = None,
+                       bar: bool = True) -> np.ndarray:
+    """BGR picture of a depth map (mm, 0 = invalid shown black), TURBO colour map over
+    a fixed range (default: 1st to 99th percentile of valid depth), with a labelled bar."""
+    d = np.asarray(depth_mm, dtype=np.float32)
+    valid = d > 0
+    if lo_mm is None or hi_mm is None:
+        vals = d[valid]
+        lo_mm, hi_mm = (float(np.percentile(vals, 1)), float(np.percentile(vals, 99))) if vals.size else (0.0, 1.0)
+    if hi_mm <= lo_mm:
+        hi_mm = lo_mm + 1.0
+    x = np.clip((d - lo_mm) / (hi_mm - lo_mm), 0, 1)
+    img = cv2.applyColorMap((255 * (1 - x)).astype(np.uint8), cv2.COLORMAP_TURBO)  # near = red
+    img[~valid] = 0
+    if not bar:
+        return img
+    h = img.shape[0]
+    bw = max(60, h // 8)
+    strip = np.zeros((h, bw, 3), np.uint8)
+    top, bot = 20, h - 20
+    ramp = np.linspace(255, 0, bot - top).astype(np.uint8)[:, None]  # near (lo, red) at the top
+    strip[top:bot, 8:24] = cv2.applyColorMap(np.repeat(ramp, 16, axis=1), cv2.COLORMAP_TURBO)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    cv2.putText(strip, f"{lo_mm:.0f}", (26, top + 10), font, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(strip, f"{hi_mm:.0f}", (26, bot), font, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(strip, "mm", (26, (top + bot) // 2), font, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+    return np.hstack([img, strip])
+
+
+def grid_pattern(size: tuple[int, int], step_px: int = 60, thickness: int = 3) -> np.ndarray:
+    """A white grid on black with a circle in the middle: distortion shows at a glance."""
+    w, h = size
+    img = np.zeros((h, w, 3), np.uint8)
+    for x in range(step_px // 2, w, step_px):
+        cv2.line(img, (x, 0), (x, h - 1), (255, 255, 255), thickness)
+    for y in range(step_px // 2, h, step_px):
+        cv2.line(img, (0, y), (w - 1, y), (255, 255, 255), thickness)
+    cv2.circle(img, (w // 2, h // 2), min(w, h) // 4, (60, 200, 255), thickness * 2)
+    return img
