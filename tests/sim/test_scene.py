@@ -206,4 +206,5 @@ def test_grey_and_colour_paths_render_the_same_grey_image(surface):
     a = rig.render_color(grey).astype(int)
     b = rig.render_color(np.dstack([grey] * 3)).astype(int)
     assert np.abs(a - b).max() <= 1
-    assert rig._color_geom["tint"] is (None if surface == "floor" else rig._color_geom["tint"])
+    # the wavy wall has one tint (shortcut taken); the floor's planks do not
+    assert (rig._color_geom["tint"] is None) == (surface == "floor")
