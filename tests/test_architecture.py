@@ -37,16 +37,23 @@ def test_app_imports_no_ui_or_qt():
         assert not bad, f"{f} imports {bad}"
 
 
-def test_pyrealsense2_only_in_the_realsense_module():
-    allowed = {"app/devices/realsense.py"}
+def test_pyrealsense2_only_in_the_realsense_package():
+    allowed = "app/devices/realsense/"
     for pkg in ("app", "calibration", "ui"):
         for f, mods in _package_imports(pkg).items():
             if "pyrealsense2" in mods:
-                assert f in allowed, f"{f} imports pyrealsense2; only {allowed} may"
+                assert f.startswith(allowed), f"{f} imports pyrealsense2; only {allowed} may"
+
+
+def test_pyrealsense2_loads_with_libusb_from_the_wheel():
+    code = "from app.devices.realsense import load_pyrealsense2 as l; rs = l(); print(rs.software_device.__name__)"
+    r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True)
+    assert r.returncode == 0 and r.stdout.strip() == "software_device", r.stderr[-800:]
 
 
 def test_core_loads_without_qt_at_run_time():
-    code = ("import sys, app, app.cli, app.sim, app.devices, calibration, calibration.models, calibration.boards; "
+    code = ("import sys, app, app.cli, app.sim, app.devices, app.devices.realsense, calibration, "
+            "calibration.models, calibration.boards; "
             "bad = [m for m in sys.modules if m.split('.')[0] in %r or m == 'pyrealsense2']; "
             "print(bad); sys.exit(1 if bad else 0)" % (QT,))
     r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True)

@@ -525,6 +525,16 @@ class GroundTruth:
         """(N, 2) true colour-pixel positions of the board's chessboard corners."""
         return self.color_pixels(self._rig.board.corners_world())
 
+    def calibration(self):
+        """The exact calibration of this rig (what a perfect calibration would find)."""
+        from calibration.calfile import Calibration
+
+        cfg = self._rig.config
+        return Calibration(camera=cfg.color.model(), projector=cfg.projector.model(), T_proj_color=cfg.T_proj_color,
+                           depth=cfg.depth.model(), T_color_depth=cfg.T_color_depth.copy(),
+                           depth_unit_mm=cfg.depth_unit_mm, device={"kind": "virtual", "name": "ground truth",
+                                                                    "serial": "virtual"})
+
     def models(self) -> dict:
         """The true device models and transforms, JSON-ready (mm, px)."""
         r = self._rig

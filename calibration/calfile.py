@@ -1,0 +1,207 @@
+"""Calibration files: the versioned JSON format of ``docs/calibration-format.md``.
+
+A :class:`Calibration` holds everything the live path needs (colour camera,
+projector, their relative pose, the depth camera and its pose), the solver
+reports, and the raw observations so a solve can be re-run. Writes are atomic
+(temporary file, fsync, rename) and keep the previous file as ``NAME.bak``; the
+loader checks every field and names the offending one.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibration.models import DIST_LENGTHS, CameraModel
+
+FORMAT = "omnisurface-calibration"
+VERSION = 1
+
+
+class CalibrationFileError(ValueError):
+    """A calibration file is unreadable or invalid; the message names the file and field."""
+
+
+@dataclass
+class Calibration:
+    """A complete camera + projector (+ depth) calibration.
+
+    Attributes:
+        camera: the colour camera.
+        projector: the projector as an inverse camera.
+        T_proj_color: 4x4, colour frame -> projector frame (mm).
+        depth: the depth camera (None if unknown).
+        T_color_depth: 4x4, depth frame -> colour frame (mm).
+        depth_unit_mm: millimetres per raw depth unit.
+        device: identity of the camera it was made with (``kind``, ``name``, ``serial``).
+        reports: solver reports (RMS px, per-view figures, ...), JSON-ready.
+        observations: raw observations (corner pixels per pose, ...), JSON-ready.
+        projection_area: the detected projection area and plane (added by the area step).
+    """
+
+    camera: CameraModel
+    projector: CameraModel
+    T_proj_color: np.ndarray
+    depth: CameraModel | None = None
+    T_color_depth: np.ndarray = field(default_factory=lambda: np.eye(4))
+    depth_unit_mm: float = 1.0
+    device: dict = field(default_factory=lambda: {"kind": "unknown", "name": "", "serial": ""})
+    reports: dict = field(default_factory=dict)
+    observations: dict = field(default_factory=dict)
+    projection_area: dict | None = None
+    created: str = ""
+    app_version: str = ""
+
+    def __post_init__(self) -> None:
+        self.T_proj_color = np.asarray(self.T_proj_color, dtype=np.float64)
+        self.T_color_depth = np.asarray(self.T_color_depth, dtype=np.float64)
+
+    def to_json(self) -> dict:
+        return {
+            "format": FORMAT,
+            "version": VERSION,
+            "created": self.created or datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "app_version": self.app_version,
+            "device": dict(self.device),
+            "camera": self.camera.to_json(),
+            "projector": self.projector.to_json(),
+            "T_proj_color": self.T_proj_color.tolist(),
+            "depth": self.depth.to_json() if self.depth is not None else None,
+            "T_color_depth": self.T_color_depth.tolist(),
+            "depth_unit_mm": self.depth_unit_mm,
+            "reports": self.reports,
+            "observations": self.observations,
+            "projection_area": self.projection_area,
+        }
+
+
+# --- validation ------------------------------------------------------------------------
+
+def _fail(path, fieldname: str, why: str):
+    raise CalibrationFileError(f"{path}: field '{fieldname}': {why}")
+
+
+def _finite_array(path, name, value, shape=None) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        _fail(path, name, "not a numeric array")
+    if shape is not None and a.shape != shape:
+        _fail(path, name, f"expected shape {shape}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        _fail(path, name, "contains NaN or infinity")
+    return a
+
+
+def _rigid(path, name, value) -> np.ndarray:
+    T = _finite_array(path, name, value, (4, 4))
+    R = T[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or not math.isclose(np.linalg.det(R), 1.0, abs_tol=1e-6):
+        _fail(path, name, "rotation part is not orthonormal with determinant +1")
+    if not np.allclose(T[3], [0, 0, 0, 1]):
+        _fail(path, name, "last row must be (0, 0, 0, 1)")
+    return T
+
+
+def _camera(path, name, d) -> CameraModel:
+    if not isinstance(d, dict):
+        _fail(path, name, "expected an object with K, dist, size")
+    for key in ("K", "dist", "size"):
+        if key not in d:
+            _fail(path, f"{name}.{key}", "missing")
+    K = _finite_array(path, f"{name}.K", d["K"], (3, 3))
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        _fail(path, f"{name}.K", f"focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
+    dist = _finite_array(path, f"{name}.dist", d["dist"]).reshape(-1)
+    if dist.size not in DIST_LENGTHS:
+        _fail(path, f"{name}.dist", f"expected {DIST_LENGTHS} coefficients, got {dist.size}")
+    size = d["size"]
+    if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
+        _fail(path, f"{name}.size", f"expected [width, height] positive integers, got {size!r}")
+    try:
+        return CameraModel(K=K, dist=dist, size=tuple(size), name=str(d.get("name", name)))
+    except ValueError as exc:
+        _fail(path, name, str(exc))
+
+
+def calibration_from_json(d: Any, path: str | Path = "<memory>") -> Calibration:
+    """Validate a parsed calibration file and build the :class:`Calibration`."""
+    if not isinstance(d, dict):
+        raise CalibrationFileError(f"{path}: not a calibration file (top level is not an object)")
+    if d.get("format") != FORMAT:
+        raise CalibrationFileError(f"{path}: not an Omnisurface calibration file (format is {d.get('format')!r})")
+    version = d.get("version")
+    if not isinstance(version, int):
+        _fail(path, "version", f"expected an integer, got {version!r}")
+    if version > VERSION:
+        raise CalibrationFileError(f"{path}: calibration format version {version} is newer than this app "
+                                   f"understands (up to {VERSION}); update Omnisurface to read it")
+    for key in ("camera", "projector", "T_proj_color"):
+        if key not in d:
+            _fail(path, key, "missing")
+    unit = d.get("depth_unit_mm", 1.0)
+    if not (isinstance(unit, (int, float)) and math.isfinite(unit) and unit > 0):
+        _fail(path, "depth_unit_mm", f"must be a positive number, got {unit!r}")
+    device = d.get("device") or {}
+    if not isinstance(device, dict):
+        _fail(path, "device", "expected an object")
+    return Calibration(
+        camera=_camera(path, "camera", d["camera"]),
+        projector=_camera(path, "projector", d["projector"]),
+        T_proj_color=_rigid(path, "T_proj_color", d["T_proj_color"]),
+        depth=_camera(path, "depth", d["depth"]) if d.get("depth") is not None else None,
+        T_color_depth=_rigid(path, "T_color_depth", d.get("T_color_depth", np.eye(4).tolist())),
+        depth_unit_mm=float(unit),
+        device=device,
+        reports=d.get("reports") or {},
+        observations=d.get("observations") or {},
+        projection_area=d.get("projection_area"),
+        created=str(d.get("created", "")),
+        app_version=str(d.get("app_version", "")),
+    )
+
+
+def load_calibration(path: str | Path) -> Calibration:
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise CalibrationFileError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise CalibrationFileError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    return calibration_from_json(d, path)
+
+
+def save_calibration(cal: Calibration, path: str | Path) -> Path:
+    """Write atomically; an existing file is kept as ``PATH.bak``. Returns the path."""
+    path = Path(path)
+    data = (json.dumps(cal.to_json(), indent=1) + "\n").encode()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        if path.exists():
+            os.replace(path, path.with_name(path.name + ".bak"))
+        os.replace(tmp, path)
+        dfd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
