@@ -1,5 +1,5 @@
 """Device seams and their implementations (virtual rig, RealSense, recordings)."""
 
-from app.devices.base import DeviceIdentity, FrameSet, FrameSource, ProjectorOutput
+from app.devices.base import DeviceDisconnected, DeviceIdentity, FrameSet, FrameSource, ProjectorOutput
 
-__all__ = ["DeviceIdentity", "FrameSet", "FrameSource", "ProjectorOutput"]
+__all__ = ["DeviceDisconnected", "DeviceIdentity", "FrameSet", "FrameSource", "ProjectorOutput"]

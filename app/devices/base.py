@@ -16,6 +16,10 @@ import numpy as np
 from calibration.models import CameraModel
 
 
+class DeviceDisconnected(RuntimeError):
+    """The device went away (unplugged, recording ended); ``read`` raises it."""
+
+
 @dataclass(frozen=True)
 class DeviceIdentity:
     """Who produced the frames: ``kind`` is ``virtual``, ``realsense`` or ``recording``."""
@@ -67,7 +71,8 @@ class FrameSource(Protocol):
     depth_unit_mm: float
 
     def read(self, timeout_s: float = 1.0) -> FrameSet:
-        """The next frame set; raises ``TimeoutError`` if none arrives in time."""
+        """The next frame set; raises ``TimeoutError`` if none arrives in time and
+        :class:`DeviceDisconnected` if the device is gone."""
         ...
 
     def close(self) -> None: ...
