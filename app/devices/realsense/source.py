@@ -1,0 +1,415 @@
+"""The RealSense frame source: a live D400 camera or a recording played back as one.
+
+Implements :class:`app.devices.base.FrameSource`. Everything librealsense reports
+is converted at this boundary: intrinsics -> :class:`CameraModel`, extrinsics ->
+``T_color_depth`` (4x4, mm, depth -> colour), depth scale -> ``depth_unit_mm``,
+colour -> BGR uint8, depth -> uint16 device units, timestamps in ms.
+
+    src = RealSenseSource()                       # first connected camera
+    src = RealSenseSource(serial="123456789012")  # a given one
+    src = RealSenseSource(bag="session.db3", real_time=False, loop=True)
+    frames = src.read(timeout_s=1.0)
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from app.devices.base import DeviceDisconnected, DeviceIdentity, FrameSet
+from app.devices.realsense._loader import load_pyrealsense2
+from app.devices.realsense.convert import T_from_extrinsics, camera_model_from_intrinsics, depth_unit_mm_from_scale
+
+
+class RecordingEnded(DeviceDisconnected):
+    """A recording played to its end (and does not loop)."""
+
+
+class NoDevice(RuntimeError):
+    """No RealSense camera is connected (or none with the requested serial)."""
+
+
+@dataclass(frozen=True)
+class StreamConfig:
+    """Requested streams (the default is the project's: depth 848x480, colour 1280x720, 30 fps)."""
+
+    depth_size: tuple[int, int] = (848, 480)
+    color_size: tuple[int, int] = (1280, 720)
+    fps: int = 30
+    depth_fps: int | None = None   # None: ``fps``
+    color_fps: int | None = None
+
+    @property
+    def fps_depth(self) -> int:
+        return int(self.depth_fps or self.fps)
+
+    @property
+    def fps_color(self) -> int:
+        return int(self.color_fps or self.fps)
+
+    def describe(self) -> str:
+        (dw, dh), (cw, ch) = self.depth_size, self.color_size
+        return f"depth {dw}x{dh}@{self.fps_depth} + colour {cw}x{ch}@{self.fps_color}"
+
+
+@dataclass(frozen=True)
+class DeviceInfo:
+    """One connected camera, as ``omnisurface devices`` lists it."""
+
+    name: str
+    serial: str
+    firmware: str
+    usb_type: str
+    product_line: str = ""
+    recommended_firmware: str = ""
+    depth_modes: tuple = field(default=(), compare=False)   # ((w, h, fps), ...) of z16 depth
+    color_modes: tuple = field(default=(), compare=False)   # ((w, h, fps), ...) of bgr8/rgb8 colour
+
+    @property
+    def usb2(self) -> bool:
+        return is_usb2(self.usb_type)
+
+    def to_json(self) -> dict:
+        return {"name": self.name, "serial": self.serial, "firmware": self.firmware, "usb_type": self.usb_type,
+                "usb2": self.usb2, "product_line": self.product_line,
+                "recommended_firmware": self.recommended_firmware,
+                "depth_modes": [list(m) for m in self.depth_modes], "color_modes": [list(m) for m in self.color_modes]}
+
+
+def is_usb2(usb_type: str) -> bool:
+    """True for a USB 2 link (librealsense's usb_type_descriptor: "2.0", "2.1", "3.2", ...)."""
+    return str(usb_type).strip().startswith("2")
+
+
+def check_modes(streams: StreamConfig, depth_modes, color_modes, usb_type: str = "") -> str | None:
+    """None when the device offers the requested modes, else a message naming the
+    modes that do work (on a USB 2 link the camera offers far fewer)."""
+    want_d = (*streams.depth_size, streams.fps_depth)
+    want_c = (*streams.color_size, streams.fps_color)
+    missing = []
+    if tuple(want_d) not in {tuple(m) for m in depth_modes}:
+        missing.append(("depth", want_d, depth_modes))
+    if tuple(want_c) not in {tuple(m) for m in color_modes}:
+        missing.append(("colour", want_c, color_modes))
+    if not missing:
+        return None
+    link = f"the camera is on a USB {usb_type} link" if is_usb2(usb_type) else ""
+    parts = []
+    for what, (w, h, f), modes in missing:
+        avail = ", ".join(f"{mw}x{mh}@{mf}" for mw, mh, mf in sorted(set(map(tuple, modes)), reverse=True)) or "none"
+        parts.append(f"{what} {w}x{h}@{f} is not offered (available: {avail})")
+    msg = "; ".join(parts)
+    if link:
+        msg = (f"{link}, which limits the modes; {msg}. Fix: use a USB 3 port and cable (blue port, short "
+               "USB 3 cable, no USB 2 hub), or choose one of the available modes")
+    return msg
+
+
+def _modes(sensor, rs, stream, formats) -> tuple:
+    out = set()
+    for p in sensor.get_stream_profiles():
+        if p.stream_type() == stream and p.format() in formats and p.is_video_stream_profile():
+            v = p.as_video_stream_profile()
+            out.add((v.width(), v.height(), v.fps()))
+    return tuple(sorted(out, reverse=True))
+
+
+def _info(dev, rs, what, default=""):
+    return dev.get_info(what) if dev.supports(what) else default
+
+
+def device_info(dev) -> DeviceInfo:
+    rs = load_pyrealsense2()
+    ci = rs.camera_info
+    depth_modes, color_modes = (), ()
+    for s in dev.query_sensors():
+        depth_modes += _modes(s, rs, rs.stream.depth, (rs.format.z16,))
+        color_modes += _modes(s, rs, rs.stream.color, (rs.format.bgr8, rs.format.rgb8))
+    return DeviceInfo(name=_info(dev, rs, ci.name), serial=_info(dev, rs, ci.serial_number),
+                      firmware=_info(dev, rs, ci.firmware_version), usb_type=_info(dev, rs, ci.usb_type_descriptor),
+                      product_line=_info(dev, rs, ci.product_line),
+                      recommended_firmware=_info(dev, rs, ci.recommended_firmware_version),
+                      depth_modes=depth_modes, color_modes=color_modes)
+
+
+def list_devices() -> list[DeviceInfo]:
+    """The connected RealSense cameras (raises ``RealSenseUnavailable`` without pyrealsense2)."""
+    rs = load_pyrealsense2()
+    return [device_info(d) for d in rs.context().query_devices()]
+
+
+class DeviceWatcher:
+    """Tracks which serials are connected, from librealsense's devices-changed
+    callback (no polling of the USB bus on every frame)."""
+
+    def __init__(self) -> None:
+        rs = load_pyrealsense2()
+        self._rs = rs
+        self._lock = threading.Lock()
+        self._ctx = rs.context()
+        self._devices = {_info(d, rs, rs.camera_info.serial_number): d for d in self._ctx.query_devices()}
+        self.events: list[tuple[str, str]] = []    # ("removed" | "added", serial), oldest first
+        self._ctx.set_devices_changed_callback(self._changed)
+
+    def _changed(self, info) -> None:
+        rs = self._rs
+        with self._lock:
+            for s, d in list(self._devices.items()):
+                if info.was_removed(d):
+                    del self._devices[s]
+                    self.events.append(("removed", s))
+            for d in info.get_new_devices():
+                s = _info(d, rs, rs.camera_info.serial_number)
+                self._devices[s] = d
+                self.events.append(("added", s))
+
+    def present(self, serial: str | None = None) -> bool:
+        with self._lock:
+            return bool(self._devices) if serial is None else serial in self._devices
+
+
+class RealSenseSource:
+    """A RealSense camera (live) or a recording (``bag=``) as a :class:`FrameSource`.
+
+    Args:
+        serial: pick the camera with this serial (default: the first one).
+        streams: requested modes; checked against what the device offers (USB 2 links offer fewer).
+        bag: play this ``.db3``/``.bag`` recording instead of a camera.
+        real_time: playback at the recorded pace (True) or as fast as the caller reads (False).
+        loop: restart the recording at its end instead of raising :class:`RecordingEnded`.
+        align: ``"none"`` (depth in its own frame) or ``"color"`` (librealsense's align: depth
+            registered to the colour camera; then ``depth_model`` is the colour model and
+            ``T_color_depth`` the identity).
+        record_to: also record the live streams to this file (librealsense's recorder).
+    """
+
+    def __init__(self, serial: str | None = None, streams: StreamConfig | None = None, *, bag: str | Path | None = None,
+                 real_time: bool = True, loop: bool = False, align: str = "none",
+                 record_to: str | Path | None = None) -> None:
+        rs = load_pyrealsense2()
+        self._rs = rs
+        if align not in ("none", "color"):
+            raise ValueError(f"align must be 'none' or 'color', got {align!r}")
+        self.streams = streams or StreamConfig()
+        self.bag = Path(bag) if bag is not None else None
+        self.loop = bool(loop)
+        self.real_time = bool(real_time)
+        self.align_mode = align
+        self.record_to = Path(record_to) if record_to is not None else None
+        self._pipe = None
+        self.closed = False
+        self._start(serial)
+
+    # --- start -----------------------------------------------------------------------------
+    def _start(self, serial: str | None) -> None:
+        rs = self._rs
+        cfg = rs.config()
+        if self.bag is not None:
+            if not self.bag.is_file():
+                raise FileNotFoundError(f"recording {self.bag} does not exist")
+            cfg.enable_device_from_file(str(self.bag), repeat_playback=self.loop)
+            # a recording holds what it holds: take its depth and colour streams as recorded
+            cfg.enable_all_streams()
+        else:
+            devices = list(rs.context().query_devices())
+            if not devices:
+                raise NoDevice("no RealSense camera is connected")
+            infos = [device_info(d) for d in devices]
+            if serial is None:
+                info = infos[0]
+            else:
+                match = [i for i in infos if i.serial == serial]
+                if not match:
+                    raise NoDevice(f"no RealSense camera with serial {serial} is connected (connected: "
+                                   + (", ".join(i.serial for i in infos) or "none") + ")")
+                info = match[0]
+            msg = check_modes(self.streams, info.depth_modes, info.color_modes, info.usb_type)
+            if msg:
+                raise ValueError(f"{info.name} {info.serial}: {msg}")
+            self.usb_type = info.usb_type
+            cfg.enable_device(info.serial)
+            s = self.streams
+            cfg.enable_stream(rs.stream.depth, s.depth_size[0], s.depth_size[1], rs.format.z16, s.fps_depth)
+            cfg.enable_stream(rs.stream.color, s.color_size[0], s.color_size[1], rs.format.bgr8, s.fps_color)
+            if self.record_to is not None:
+                cfg.enable_record_to_file(str(self.record_to))
+        pipe = rs.pipeline()
+        try:
+            profile = pipe.start(cfg)
+        except RuntimeError as exc:
+            what = f"recording {self.bag}" if self.bag is not None else "the camera"
+            raise ValueError(f"librealsense could not start {what}: {exc}") from None
+        self._pipe = pipe
+        self._profile = profile
+        dev = profile.get_device()
+        self._device = dev
+        ci = rs.camera_info
+        if self.bag is not None:
+            pb = dev.as_playback()
+            pb.set_real_time(self.real_time)
+            self._playback = pb
+            self.usb_type = _info(dev, rs, ci.usb_type_descriptor)
+        else:
+            self._playback = None
+        self.identity = DeviceIdentity(kind="recording" if self.bag is not None else "realsense",
+                                       name=_info(dev, rs, ci.name, "RealSense"),
+                                       serial=_info(dev, rs, ci.serial_number),
+                                       firmware=_info(dev, rs, ci.firmware_version))
+        try:
+            dprof = profile.get_stream(rs.stream.depth).as_video_stream_profile()
+            cprof = profile.get_stream(rs.stream.color).as_video_stream_profile()
+        except RuntimeError:
+            pipe.stop()
+            raise ValueError(f"{self.bag or 'the camera'} has no depth and colour streams") from None
+        self._dprof, self._cprof = dprof, cprof
+        self.color_model = camera_model_from_intrinsics(cprof.get_intrinsics(), "color")
+        self.raw_depth_model = camera_model_from_intrinsics(dprof.get_intrinsics(), "depth")
+        self.raw_T_color_depth = T_from_extrinsics(dprof.get_extrinsics_to(cprof))
+        depth_sensor = dev.first_depth_sensor()
+        self.depth_unit_mm = depth_unit_mm_from_scale(depth_sensor.get_depth_scale())
+        self._depth_sensor = depth_sensor
+        self._color_sensor = self._find_color_sensor(dev)
+        self._color_format = cprof.format()
+        self._align = rs.align(rs.stream.color) if self.align_mode == "color" else None
+        if self._align is not None:
+            self.depth_model = self.color_model
+            self.T_color_depth = np.eye(4)
+        else:
+            self.depth_model = self.raw_depth_model
+            self.T_color_depth = self.raw_T_color_depth
+
+    def _find_color_sensor(self, dev):
+        rs = self._rs
+        for s in dev.query_sensors():
+            if any(p.stream_type() == rs.stream.color for p in s.get_stream_profiles()):
+                return s
+        return None
+
+    # --- frames ----------------------------------------------------------------------------
+    def read(self, timeout_s: float = 1.0) -> FrameSet:
+        if self.closed:
+            raise DeviceDisconnected("the RealSense source is closed")
+        rs = self._rs
+        ms = max(1, int(round(timeout_s * 1000)))
+        try:
+            ok, fs = self._pipe.try_wait_for_frames(ms)
+        except RuntimeError as exc:
+            raise DeviceDisconnected(f"{self.identity.name} {self.identity.serial}: {exc}") from None
+        if not ok:
+            if self._playback is not None and self._playback.current_status() == rs.playback_status.stopped:
+                raise RecordingEnded(f"recording {self.bag} ended")
+            if self.bag is None and not self._device_connected():
+                raise DeviceDisconnected(f"{self.identity.name} {self.identity.serial} was disconnected")
+            raise TimeoutError(f"no frames from {self.identity.name} {self.identity.serial} within {timeout_s:g} s")
+        if self._align is not None:
+            fs = self._align.process(fs)
+        d, c = fs.get_depth_frame(), fs.get_color_frame()
+        if not d or not c:
+            raise TimeoutError("an incomplete frame set arrived (depth or colour missing)")
+        depth = np.array(d.get_data(), dtype=np.uint16, copy=True)
+        color = np.array(c.get_data(), dtype=np.uint8, copy=True)
+        if self._color_format == rs.format.rgb8:
+            color = np.ascontiguousarray(color[..., ::-1])
+        elif self._color_format not in (rs.format.bgr8,):
+            raise ValueError(f"colour format {self._color_format} is not supported (record bgr8 or rgb8)")
+        return FrameSet(color=color, depth_raw=depth, depth_unit_mm=self.depth_unit_mm,
+                        color_timestamp_ms=float(c.get_timestamp()), depth_timestamp_ms=float(d.get_timestamp()),
+                        color_frame_number=int(c.get_frame_number()), depth_frame_number=int(d.get_frame_number()))
+
+    def _device_connected(self) -> bool:
+        rs = self._rs
+        try:
+            return any(_info(d, rs, rs.camera_info.serial_number) == self.identity.serial
+                       for d in rs.context().query_devices())
+        except RuntimeError:
+            return False
+
+    # --- controls --------------------------------------------------------------------------
+    def _set(self, sensor, option, value, what: str) -> None:
+        if self.bag is not None:
+            raise ValueError(f"{what} cannot be changed on a recording")
+        if sensor is None or not sensor.supports(option):
+            raise ValueError(f"{self.identity.name} does not support {what}")
+        if sensor.is_option_read_only(option):
+            raise ValueError(f"{what} is read-only on {self.identity.name} right now")
+        r = sensor.get_option_range(option)
+        if not (r.min <= value <= r.max):
+            raise ValueError(f"{what} must be within [{r.min:g}, {r.max:g}], got {value:g}")
+        sensor.set_option(option, float(value))
+
+    def set_emitter(self, enabled: bool, power_mw: float | None = None) -> None:
+        """Turn the IR laser projector (emitter) on/off and optionally set its power (mW)."""
+        opt = self._rs.option
+        self._set(self._depth_sensor, opt.emitter_enabled, 1.0 if enabled else 0.0, "the emitter")
+        if power_mw is not None:
+            self._set(self._depth_sensor, opt.laser_power, float(power_mw), "the laser power")
+
+    def set_auto_exposure(self, enabled: bool, exposure: float | None = None, gain: float | None = None,
+                          sensor: str = "color") -> None:
+        """Auto-exposure on (True) or locked (False) on the ``color`` or ``depth`` sensor, with
+        an optional manual exposure (us) and gain (set after switching auto-exposure off)."""
+        opt = self._rs.option
+        s = self._color_sensor if sensor == "color" else self._depth_sensor
+        self._set(s, opt.enable_auto_exposure, 1.0 if enabled else 0.0, f"{sensor} auto-exposure")
+        if exposure is not None:
+            self._set(s, opt.exposure, float(exposure), f"{sensor} exposure")
+        if gain is not None:
+            self._set(s, opt.gain, float(gain), f"{sensor} gain")
+
+    def set_auto_white_balance(self, enabled: bool, white_balance_k: float | None = None) -> None:
+        opt = self._rs.option
+        self._set(self._color_sensor, opt.enable_auto_white_balance, 1.0 if enabled else 0.0, "auto white balance")
+        if white_balance_k is not None:
+            self._set(self._color_sensor, opt.white_balance, float(white_balance_k), "the white balance")
+
+    def set_visual_preset(self, name: str) -> None:
+        """A D400 visual preset by name: default, hand, high_accuracy, high_density, medium_density, ..."""
+        presets = {n: getattr(self._rs.rs400_visual_preset, n) for n in dir(self._rs.rs400_visual_preset)
+                   if not n.startswith("_") and n not in ("name", "value")}
+        if name not in presets:
+            raise ValueError(f"unknown visual preset {name!r}; choose from {', '.join(sorted(presets))}")
+        self._set(self._depth_sensor, self._rs.option.visual_preset, float(int(presets[name])), "the visual preset")
+
+    def lock_for_calibration(self, exposure: float | None = None, gain: float | None = None) -> None:
+        """Lock colour auto-exposure and auto white balance (calibration captures need fixed ones)."""
+        self.set_auto_exposure(False, exposure, gain, sensor="color")
+        self.set_auto_white_balance(False)
+
+    def options(self) -> dict:
+        """Current values of the main options of both sensors (what the device supports)."""
+        rs = self._rs
+        out = {}
+        for label, s in (("depth", self._depth_sensor), ("color", self._color_sensor)):
+            if s is None:
+                continue
+            vals = {}
+            for o in s.get_supported_options():
+                try:
+                    vals[str(o).split(".")[-1]] = float(s.get_option(o))
+                except RuntimeError:
+                    pass
+            out[label] = vals
+        return out
+
+    # --- playback --------------------------------------------------------------------------
+    def set_real_time(self, real_time: bool) -> None:
+        if self._playback is None:
+            raise ValueError("real-time pacing applies to recordings only")
+        self.real_time = bool(real_time)
+        self._playback.set_real_time(self.real_time)
+
+    def duration_s(self) -> float | None:
+        return self._playback.get_duration().total_seconds() if self._playback is not None else None
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        try:
+            self._pipe.stop()
+        except RuntimeError:
+            pass
+        self._pipe = None
