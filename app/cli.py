@@ -42,6 +42,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--frames", type=int, default=15, help="frames timed per figure (median reported)")
     b.add_argument("--scale", type=float, default=1.0)
     b.add_argument("--json", action="store_true", help="print one JSON object")
+
+    from app import cli_devices
+    cli_devices.register(sub)
     return parser
 
 
@@ -129,6 +132,9 @@ def main(argv: list[str] | None = None) -> int:
         return cmd_sim_render(args)
     if args.command == "sim" and args.sim_command == "bench":
         return cmd_sim_bench(args)
+    if args.command in ("devices", "record"):
+        from app import cli_devices
+        return cli_devices.dispatch(args)
     parser.print_help()
     return 0
 
