@@ -1,0 +1,123 @@
+"""Opening a rig from a ``--rig`` spec: ``sim``, ``realsense[:SERIAL]`` or ``bag:FILE``.
+
+    rig = open_rig("realsense")        # falls back to the virtual rig when no camera is connected
+    rig.source.read()                   # FrameSource
+    rig.projector                       # ProjectorOutput for the virtual rig, else None
+    print(rig.message)                  # what was opened, and why (e.g. the fallback)
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from pathlib import Path
+
+from app.devices.base import DeviceIdentity, FrameSource, ProjectorOutput
+
+RIG_HELP = "sim (the virtual rig), realsense[:SERIAL] (a camera) or bag:FILE (a .db3/.bag recording)"
+
+
+@dataclass(frozen=True)
+class RigSpec:
+    kind: str                 # "sim" | "realsense" | "bag"
+    serial: str | None = None
+    path: Path | None = None
+
+    @classmethod
+    def parse(cls, spec: str) -> "RigSpec":
+        s = str(spec).strip()
+        if s == "sim":
+            return cls("sim")
+        if s == "realsense" or s.startswith("realsense:"):
+            serial = s.partition(":")[2].strip() or None
+            if s.startswith("realsense:") and not serial:
+                raise ValueError("--rig realsense:SERIAL needs a serial number after the colon")
+            return cls("realsense", serial=serial)
+        if s.startswith("bag:"):
+            p = s[4:].strip()
+            if not p:
+                raise ValueError("--rig bag:FILE needs a recording file after the colon")
+            return cls("bag", path=Path(p))
+        raise ValueError(f"unknown rig {spec!r}; use {RIG_HELP}")
+
+
+@dataclass
+class OpenedRig:
+    source: FrameSource
+    projector: ProjectorOutput | None     # the virtual projector for ``sim``; real ones are the GUI's window
+    kind: str                             # what was actually opened: sim | realsense | bag
+    message: str                          # one line for the user
+    rig: object | None = None             # the VirtualRig, for ``sim``
+    fell_back: bool = False
+
+
+def open_rig(spec: str | RigSpec, *, surface: str = "wavy", scale: float = 1.0, seed: int = 0, streams=None,
+             real_time: bool = True, loop: bool = False, fallback: bool = True, sim_config=None) -> OpenedRig:
+    """Open the rig ``spec`` names. ``realsense`` without a serial falls back to the
+    virtual rig when no camera is connected or pyrealsense2 cannot load (if
+    ``fallback``), and says so in ``message``. Raises ``ValueError`` (bad spec,
+    unreadable recording), ``FileNotFoundError`` or the RealSense errors otherwise."""
+    spec = RigSpec.parse(spec) if isinstance(spec, str) else spec
+    if spec.kind == "sim":
+        return _open_sim(surface, scale, seed, sim_config, "the virtual rig")
+    from app.devices.realsense import RealSenseUnavailable
+
+    if spec.kind == "bag":
+        if not spec.path.is_file():
+            raise FileNotFoundError(f"recording {spec.path} does not exist")
+        from app.devices.realsense.source import RealSenseSource
+
+        src = RealSenseSource(bag=spec.path, real_time=real_time, loop=loop)
+        pace = "real time" if real_time else "as fast as possible"
+        return OpenedRig(src, None, "bag", f"playing {spec.path} ({src.identity.name} {src.identity.serial}, {pace}"
+                         + (", looping" if loop else "") + ")")
+    try:
+        from app.devices.realsense.source import NoDevice, RealSenseSource
+
+        try:
+            src = RealSenseSource(spec.serial, streams)
+        except NoDevice as exc:
+            if not fallback or spec.serial is not None:
+                raise
+            return _open_sim(surface, scale, seed, sim_config, f"{exc}; using the virtual rig instead "
+                             "(or play a recording with --rig bag:FILE)", fell_back=True)
+    except RealSenseUnavailable as exc:
+        if not fallback or spec.serial is not None:
+            raise
+        return _open_sim(surface, scale, seed, sim_config, f"{exc}; using the virtual rig instead", fell_back=True)
+    return OpenedRig(src, None, "realsense", f"{src.identity.name} {src.identity.serial} "
+                     f"(firmware {src.identity.firmware}, USB {getattr(src, 'usb_type', '?')})")
+
+
+def _open_sim(surface, scale, seed, sim_config, message, fell_back=False) -> OpenedRig:
+    from app.sim import RigConfig, VirtualRig, load_surface
+
+    cfg = sim_config or RigConfig(seed=seed)
+    if scale != 1.0:
+        cfg = cfg.scaled(scale)
+    rig = VirtualRig(load_surface(surface) if isinstance(surface, str) else surface, cfg)
+    return OpenedRig(rig.camera, rig.projector, "sim", message, rig=rig, fell_back=fell_back)
+
+
+def calibration_device_warning(calibration, identity: DeviceIdentity) -> str | None:
+    """A warning when ``calibration`` was made with another camera than ``identity``
+    (by serial), else None. A virtual-rig calibration used with a real camera (or the
+    reverse) is warned about too."""
+    dev = getattr(calibration, "device", None) or {}
+    cal_serial = str(dev.get("serial", "") or "")
+    cal_kind = str(dev.get("kind", "") or "")
+    if not cal_serial:
+        return (f"the calibration does not say which camera it was made with; check that it belongs to "
+                f"{identity.name} {identity.serial}")
+    if cal_serial != identity.serial:
+        made = f"{dev.get('name', '') or cal_kind} {cal_serial}".strip()
+        return (f"the calibration was made with {made}, not with {identity.name} {identity.serial}: "
+                "recalibrate, or open the camera it belongs to")
+    return None
+
+
+def add_rig_arguments(parser: argparse.ArgumentParser, default: str = "realsense") -> None:
+    """``--rig``, ``--fast`` and ``--loop`` for every command that takes a rig."""
+    parser.add_argument("--rig", default=default, metavar="RIG", help=f"{RIG_HELP} (default: {default})")
+    parser.add_argument("--fast", action="store_true", help="play a recording as fast as possible (not real time)")
+    parser.add_argument("--loop", action="store_true", help="loop a recording")
