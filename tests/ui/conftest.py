@@ -1,0 +1,34 @@
+"""Widget tests: offscreen (tests/conftest.py sets QT_QPA_PLATFORM), small virtual rigs,
+and a check that no test leaves top-level widgets behind."""
+
+import pytest
+
+
+@pytest.fixture(autouse=True)
+def no_leaked_widgets(qapp):
+    from PySide6.QtCore import QCoreApplication, QEvent
+    from PySide6.QtWidgets import QApplication
+
+    def flush():
+        for _ in range(3):
+            QApplication.processEvents()
+            QCoreApplication.sendPostedEvents(None, QEvent.Type.DeferredDelete)
+
+    flush()
+    before = {id(w) for w in QApplication.topLevelWidgets()}
+    yield
+    flush()
+    leaked = [w for w in QApplication.topLevelWidgets() if id(w) not in before]
+    names = [f"{type(w).__name__}({w.windowTitle()!r})" for w in leaked]
+    for w in leaked:
+        w.close()
+        w.deleteLater()
+    flush()
+    assert not leaked, f"test leaked top-level widgets: {names}"
+
+
+@pytest.fixture
+def settings(tmp_path):
+    from PySide6.QtCore import QSettings
+
+    return QSettings(str(tmp_path / "settings.ini"), QSettings.Format.IniFormat)
