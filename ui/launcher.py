@@ -1,0 +1,76 @@
+"""The ``omnisurface`` console script.
+
+With a subcommand (``sim render``, ``--version``, ...) it hands over to the
+headless command line :func:`app.cli.main` and never imports Qt, so those
+commands work on machines without a display or Qt libraries. Without one it
+starts the operator GUI (Qt is imported only then).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _subcommands() -> set[str]:
+    from app.cli import build_parser
+
+    parser = build_parser()
+    for action in parser._actions:  # the sub-parser action lists the subcommands
+        if isinstance(action, argparse._SubParsersAction):
+            return set(action.choices)
+    return set()
+
+
+def build_gui_parser() -> argparse.ArgumentParser:
+    subs = ", ".join(sorted(_subcommands()))
+    p = argparse.ArgumentParser(
+        prog="omnisurface",
+        description="Distortion-free projection onto non-flat workspaces. Without a subcommand this starts the "
+                    f"operator GUI; subcommands ({subs}) run headless: omnisurface SUBCOMMAND --help.")
+    p.add_argument("--version", action="store_true", help="print the version and exit")
+    p.add_argument("--rig", default=None, metavar="sim|realsense[:SERIAL]|bag:FILE",
+                   help="the camera (default: the last one used, else a connected RealSense, else the virtual rig)")
+    p.add_argument("--surface", default=None, metavar="NAME|FILE.npy",
+                   help="virtual rig surface: plane, wavy, corner, floor, boxes or a .npy height map (default wavy)")
+    p.add_argument("--sim-scale", type=float, default=1.0, metavar="F",
+                   help="virtual rig resolution factor (default 1; 0.5 for a faster preview on slow machines)")
+    p.add_argument("--calib", default=None, metavar="FILE.json", help="load this calibration file")
+    p.add_argument("--projector-screen", default=None, metavar="INDEX|NAME",
+                   help="the screen the projector is on (index in the screen list or its name)")
+    p.add_argument("--live", action="store_true",
+                   help="with --calib: open straight into Live with the projector window fullscreen")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    first = next((a for a in argv if not a.startswith("-")), None)
+    if (first is not None and first in _subcommands()) or argv == ["--version"]:
+        from app.cli import main as cli_main
+
+        return cli_main(argv)
+    parser = build_gui_parser()
+    opts = parser.parse_args(argv)
+    if opts.version:
+        from app.cli import main as cli_main
+
+        return cli_main(["--version"])
+    if opts.sim_scale <= 0 or opts.sim_scale > 1:
+        parser.error(f"--sim-scale must be in (0, 1], got {opts.sim_scale}")
+    if opts.live and not opts.calib:
+        parser.error("--live needs --calib FILE.json (a calibration to run with)")
+    from app.session import DeviceChoice
+
+    if opts.rig is not None:
+        try:
+            DeviceChoice.parse(opts.rig, surface=opts.surface or "wavy")
+        except ValueError as exc:
+            parser.error(str(exc))
+    from ui.app import run_gui  # Qt is imported here, not before
+
+    return run_gui(opts)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
