@@ -1,0 +1,1 @@
+"""Surface engine: depth refinement (refine), projection area (area)."""
