@@ -45,8 +45,9 @@ def build_gui_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    first = next((a for a in argv if not a.startswith("-")), None)
-    if (first is not None and first in _subcommands()) or argv == ["--version"]:
+    # app.cli's grammar: the subcommand comes first (``omnisurface sim render ...``); a
+    # word after a GUI option is that option's value (``--rig sim``)
+    if (argv and argv[0] in _subcommands()) or argv == ["--version"]:
         from app.cli import main as cli_main
 
         return cli_main(argv)

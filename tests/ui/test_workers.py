@@ -1,0 +1,89 @@
+"""Workers: results, progress, errors and cancel arrive as signals on the GUI thread;
+the lag probe sees a stall of known length."""
+
+import threading
+import time
+
+import pytest
+from PySide6.QtCore import QThread
+from PySide6.QtWidgets import QApplication
+
+from ui.workers import LagProbe, Progress, Worker
+
+
+def test_function_worker_returns_on_the_gui_thread(qtbot):
+    seen = {}
+    w = Worker(lambda a, b: (a + b, threading.current_thread().name), 2, 3)
+    w.signals.returned.connect(lambda v: seen.update(value=v, thread=QThread.currentThread()))
+    with qtbot.waitSignal(w.signals.finished, timeout=5000):
+        w.start()
+    assert seen["value"][0] == 5
+    assert seen["value"][1] != threading.main_thread().name          # ran on a pool thread
+    assert seen["thread"] is QApplication.instance().thread()        # delivered on the GUI thread
+
+
+def test_generator_progress_yields_and_return_value(qtbot):
+    def gen(n):
+        for i in range(n):
+            yield Progress((i + 1) / n, f"step {i + 1}")
+            yield {"i": i}
+        return "done"
+
+    progress, items, result = [], [], []
+    w = Worker(gen, 4)
+    w.signals.progress.connect(lambda f, m: progress.append((f, m)))
+    w.signals.yielded.connect(items.append)
+    w.signals.returned.connect(result.append)
+    with qtbot.waitSignal(w.signals.finished, timeout=5000):
+        w.start()
+    assert progress == [(0.25, "step 1"), (0.5, "step 2"), (0.75, "step 3"), (1.0, "step 4")]
+    assert items == [{"i": i} for i in range(4)] and result == ["done"]
+
+
+def test_errors_are_signalled_not_raised(qtbot):
+    def boom():
+        raise ValueError("board not found in view 3")
+
+    errs = []
+    w = Worker(boom)
+    w.signals.errored.connect(errs.append)
+    with qtbot.waitSignal(w.signals.finished, timeout=5000):
+        w.start()
+    assert len(errs) == 1 and isinstance(errs[0], ValueError) and "view 3" in str(errs[0])
+
+
+def test_cancel_stops_a_generator_at_its_next_yield(qtbot):
+    gate = threading.Event()
+    steps = []
+
+    def gen():
+        for i in range(1000):
+            steps.append(i)
+            if i == 2:
+                gate.wait(5)
+            yield (i + 1) / 1000
+        return "finished"
+
+    returned, aborted = [], []
+    w = Worker(gen)
+    w.signals.returned.connect(returned.append)
+    w.signals.aborted.connect(lambda: aborted.append(True))
+    w.start()
+    qtbot.waitUntil(lambda: len(steps) == 3, timeout=5000)
+    w.cancel()
+    gate.set()
+    qtbot.waitUntil(w.done.is_set, timeout=5000)
+    QApplication.processEvents()
+    assert aborted == [True] and returned == []
+    assert len(steps) <= 4  # at most the step that was running when cancel came
+
+
+def test_lag_probe_measures_a_known_stall(qtbot):
+    probe = LagProbe(interval_ms=5)
+    probe.start()
+    qtbot.wait(100)
+    time.sleep(0.12)  # the GUI thread is blocked for 120 ms on purpose: what the probe must see
+    qtbot.wait(50)
+    probe.stop()
+    assert probe.worst_ms == pytest.approx(120, abs=40)
+    assert probe.percentile_ms(50) < 20

@@ -1,0 +1,183 @@
+"""The devices the session is connected to: the camera (with its frame pump) and the
+projector output (the projector window, and with the virtual rig the rig's own
+projector). Views talk to it through signals; it never touches their widgets."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+from PySide6.QtCore import QObject, Signal
+from PySide6.QtGui import QGuiApplication
+
+from app.session import DeviceChoice, Session, StepStatus
+from app.viz import grid_pattern
+from ui.devices import OpenDevice, open_device
+from ui.projector_window import ProjectorWindow
+from ui.workers import FramePump, Worker
+
+
+def fit_1to1(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``image`` placed pixel for pixel at the top-left of a black (h, w) frame
+    (cropped where larger): the projector window never resamples."""
+    w, h = size
+    if image.shape[1] == w and image.shape[0] == h:
+        return image
+    out = np.zeros((h, w) + image.shape[2:], np.uint8)
+    hh, ww = min(h, image.shape[0]), min(w, image.shape[1])
+    out[:hh, :ww] = image[:hh, :ww]
+    return out
+
+
+def grid_test_pattern(size: tuple[int, int]) -> np.ndarray:
+    """The test pattern: one-pixel lines every 40 px, three-pixel lines every 200 px,
+    a circle in the middle (distortion and pixel exactness show at a glance)."""
+    w, h = size
+    img = grid_pattern((w, h), step_px=200, thickness=3)
+    img[:, ::40] = 255
+    img[::40, :] = 255
+    return img
+
+
+class ProjectorTee:
+    """The session's :class:`~app.devices.base.ProjectorOutput`: frames go to the
+    projector window (if open) and, with the virtual rig, to the rig's projector.
+
+    ``size`` is the projector's resolution: the rig's with the virtual rig, else the
+    window's. The window shows a frame of another size 1:1 at its top-left.
+    The rig's projector is fed on the frame pump's thread (the rig is not shared
+    between threads), via :meth:`apply_pending`.
+    """
+
+    def __init__(self, window: ProjectorWindow | None, rig=None) -> None:
+        self.window = window
+        self.rig = rig
+        self._pending: np.ndarray | None = None
+        self._lock = threading.Lock()
+
+    @property
+    def size(self) -> tuple[int, int]:
+        if self.rig is not None:
+            return tuple(self.rig.projector.size)
+        if self.window is not None and self.window.size != (0, 0):
+            return self.window.size
+        return (0, 0)
+
+    def show(self, image: np.ndarray) -> None:
+        img = np.asarray(image)
+        w, h = self.size
+        if img.dtype != np.uint8 or img.shape[:2] != (h, w):
+            raise ValueError(f"projector frame must be uint8 ({h}, {w}[, 3]), got {img.dtype} {img.shape}")
+        if self.window is not None and self.window.is_open():
+            self.window.show(fit_1to1(img, self.window.size))
+        if self.rig is not None:
+            with self._lock:
+                self._pending = img.copy()
+
+    def apply_pending(self) -> None:
+        with self._lock:
+            img, self._pending = self._pending, None
+        if img is not None:
+            self.rig.projector.show(img)
+
+
+class DeviceController(QObject):
+    """Connects the session's device choice; runs the frame pump; owns the projector window."""
+
+    connected = Signal(str)        # description
+    connect_failed = Signal(str)   # why
+    disconnected = Signal(str)     # why
+    projector_lost = Signal(str)   # screen name
+    projector_back = Signal(str)
+
+    def __init__(self, session: Session, sim_scale: float = 1.0, parent=None) -> None:
+        super().__init__(parent)
+        self.session = session
+        self.sim_scale = sim_scale
+        self.device: OpenDevice | None = None
+        self.pump: FramePump | None = None
+        self.window = ProjectorWindow(parent=self)
+        self.window.screen_lost.connect(self.projector_lost)
+        self.window.screen_back.connect(self.projector_back)
+        self.output = ProjectorTee(self.window)
+        self._worker: Worker | None = None
+
+    # --- camera -----------------------------------------------------------------------
+    def connect_device(self, choice: DeviceChoice | None = None) -> Worker:
+        """Open the device on a worker thread (a full-resolution virtual rig takes seconds)."""
+        choice = choice or self.session.device
+        self.disconnect_device()
+        self.session.set_step("devices", StepStatus("active", f"connecting {choice.describe()} ..."))
+        w = Worker(open_device, choice, self.sim_scale)
+        w.signals.returned.connect(self._opened)
+        w.signals.errored.connect(self._open_failed)
+        self._worker = w
+        return w.start()
+
+    def _opened(self, dev: OpenDevice) -> None:
+        if dev.choice != self.session.device:  # the operator chose another device meanwhile
+            dev.close()
+            return
+        self.device = dev
+        self.output = ProjectorTee(self.window, dev.rig)
+        self.pump = FramePump(dev.source, before_read=self.output.apply_pending if dev.rig is not None else None)
+        self.pump.failed.connect(self._pump_failed)
+        self.pump.start()
+        what = dev.choice.describe()
+        self.session.set_step("devices", StepStatus("ok", f"{what} connected"))
+        self.connected.emit(what)
+
+    def _open_failed(self, exc: Exception) -> None:
+        msg = f"cannot open {self.session.device.describe()}: {exc}"
+        self.session.set_step("devices", StepStatus("failed", msg))
+        self.connect_failed.emit(msg)
+
+    def _pump_failed(self, why: str) -> None:
+        self.session.set_step("devices", StepStatus("failed", why))
+        self.disconnected.emit(why)
+
+    def disconnect_device(self) -> None:
+        if self.pump is not None:
+            self.pump.stop()
+            self.pump = None
+        if self.device is not None:
+            self.device.close()
+            self.device = None
+        self.output = ProjectorTee(self.window)
+
+    def wait_idle(self, timeout_s: float = 30.0) -> bool:
+        """Wait for a pending connect worker (tests and shutdown)."""
+        return self._worker is None or self._worker.done.wait(timeout_s)
+
+    # --- projector ----------------------------------------------------------------------
+    def screen_for(self, name: str):
+        for s in QGuiApplication.screens():
+            if s.name() == name:
+                return s
+        return None
+
+    def open_projector(self) -> bool:
+        scr = self.screen_for(self.session.projector_screen)
+        if scr is None:
+            return False
+        self.window.open_on(scr)
+        return True
+
+    def show_test_pattern(self) -> tuple[int, int]:
+        """A grid on the projector (window and rig); returns the frame size used."""
+        size = self.output.size
+        if size == (0, 0):
+            raise RuntimeError("no projector: choose a projector screen or connect the virtual rig")
+        self.output.show(grid_test_pattern(size))
+        return size
+
+    def blank_projector(self) -> None:
+        w, h = self.output.size
+        if w and h:
+            self.output.show(np.zeros((h, w), np.uint8))
+
+    def shutdown(self) -> None:
+        self.wait_idle(30.0)
+        self.disconnect_device()
+        self.window.dispose()
+

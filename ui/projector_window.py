@@ -1,0 +1,239 @@
+"""The projector window: frameless, black, fullscreen on the projector's screen,
+pixel-exact.
+
+A W x H frame maps 1:1 onto the screen's device pixels: the image is handed to
+the painter with the window's device pixel ratio, so Qt's high-DPI scaling is
+undone exactly and no resampling happens (no smoothing either); a frame
+smaller than the screen sits at the top-left corner on black, a larger one is
+cropped. A one-pixel grid therefore shows as one-pixel lines.
+
+:class:`ProjectorWindow` is the Qt side of the
+:class:`~app.devices.base.ProjectorOutput` seam (``size``, ``show(image)``).
+It is a QObject that owns the widget (a QWidget has its own ``show()``), so the
+seam's ``show(image)`` means "display this frame". With the virtual rig, a
+``mirror`` (the rig's projector, or anything with ``show(image)``) receives every
+frame too, so the simulated camera sees what the window shows.
+
+Keys: Esc blanks and leaves fullscreen; B blanks.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+from PySide6.QtCore import QObject, QPoint, Qt, Signal
+from PySide6.QtGui import QGuiApplication, QImage, QKeyEvent, QPainter, QScreen
+from PySide6.QtWidgets import QWidget
+
+
+def native_size(screen: QScreen) -> tuple[int, int]:
+    """(width, height) of a screen in device pixels."""
+    g = screen.geometry()
+    dpr = screen.devicePixelRatio()
+    return round(g.width() * dpr), round(g.height() * dpr)
+
+
+def screen_key(screen: QScreen) -> str:
+    """How a screen is recognised when it comes back: its name (the connector, e.g.
+    HDMI-1), or its geometry where the platform gives no name."""
+    g = screen.geometry()
+    return screen.name() or f"unnamed {g.width()}x{g.height()}+{g.x()}+{g.y()}"
+
+
+def frame_to_qimage(image: np.ndarray) -> QImage:
+    """A QImage that shares nothing with ``image`` ((H, W) grey or (H, W, 3) BGR uint8)."""
+    img = np.ascontiguousarray(image)
+    h, w = img.shape[:2]
+    if img.ndim == 2:
+        q = QImage(img.data, w, h, img.strides[0], QImage.Format.Format_Grayscale8)
+    else:
+        q = QImage(img.data, w, h, img.strides[0], QImage.Format.Format_BGR888)
+    return q.copy()  # own the pixels: the array may change after show()
+
+
+class _Canvas(QWidget):
+    def __init__(self, owner: "ProjectorWindow") -> None:
+        super().__init__(None, Qt.WindowType.FramelessWindowHint | Qt.WindowType.Window)
+        self._owner = owner
+        self.setWindowTitle("Omnisurface projector")
+        self.setAttribute(Qt.WidgetAttribute.WA_OpaquePaintEvent, True)
+        self.setAttribute(Qt.WidgetAttribute.WA_NoSystemBackground, True)
+        self.setStyleSheet("background: black;")
+        self.setCursor(Qt.CursorShape.BlankCursor)
+        self.setFocusPolicy(Qt.FocusPolicy.StrongFocus)
+        self.image: QImage | None = None
+
+    def paintEvent(self, event) -> None:
+        p = QPainter(self)
+        p.setRenderHint(QPainter.RenderHint.SmoothPixmapTransform, False)
+        p.fillRect(self.rect(), Qt.GlobalColor.black)
+        if self.image is not None:
+            # device pixels -> logical units: drawn at the window's own dpr, one image
+            # pixel covers exactly one device pixel
+            self.image.setDevicePixelRatio(self.devicePixelRatioF())
+            p.drawImage(QPoint(0, 0), self.image)
+        p.end()
+
+    def keyPressEvent(self, event: QKeyEvent) -> None:
+        if event.key() == Qt.Key.Key_Escape:
+            self._owner.blank()
+            self._owner.leave_fullscreen()
+        elif event.key() == Qt.Key.Key_B:
+            self._owner.blank()
+        else:
+            super().keyPressEvent(event)
+
+    def closeEvent(self, event) -> None:
+        self._owner._on_closed()
+        super().closeEvent(event)
+
+
+class ProjectorWindow(QObject):
+    """Fullscreen output on one screen; a :class:`~app.devices.base.ProjectorOutput`.
+
+    Signals:
+        screen_lost(name): the window's screen went away; the window closed.
+        screen_back(name): that screen is connected again (call :meth:`put_back`).
+        shown(): a new frame is on screen.
+    """
+
+    screen_lost = Signal(str)
+    screen_back = Signal(str)
+    shown = Signal()
+
+    def __init__(self, size: tuple[int, int] | None = None, mirror=None, parent: QObject | None = None) -> None:
+        super().__init__(parent)
+        self._fixed_size = tuple(size) if size is not None else None
+        self.mirror = mirror
+        self.widget = _Canvas(self)
+        self.screen_name = ""
+        self._screen_key = ""
+        self.lost = False
+        self._frame: np.ndarray | None = None
+        self.on_key: Callable[[str], None] | None = None
+        app = QGuiApplication.instance()
+        app.screenRemoved.connect(self._on_screen_removed)
+        app.screenAdded.connect(self._on_screen_added)
+
+    # --- ProjectorOutput --------------------------------------------------------------
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height) of the frames it takes: fixed at construction, else the
+        device-pixel size of its screen."""
+        if self._fixed_size is not None:
+            return self._fixed_size
+        w = self.widget
+        if w.isVisible() and w.windowHandle() is not None:
+            # what the platform really renders: logical size x the window's own dpr (some
+            # platforms, offscreen among them, give windows another dpr than the screen reports)
+            dpr = w.windowHandle().devicePixelRatio()
+            return round(w.width() * dpr), round(w.height() * dpr)
+        scr = self.screen()
+        return native_size(scr) if scr is not None else (0, 0)
+
+    def show(self, image: np.ndarray) -> None:
+        img = np.asarray(image)
+        w, h = self.size
+        if img.dtype != np.uint8 or img.ndim not in (2, 3) or img.shape[:2] != (h, w) or (
+                img.ndim == 3 and img.shape[2] != 3):
+            raise ValueError(f"projector frame must be uint8 of shape ({h}, {w}) or ({h}, {w}, 3), "
+                             f"got {img.dtype} {img.shape}")
+        self._frame = img.copy()
+        self.widget.image = frame_to_qimage(img)
+        self.widget.update()
+        if self.mirror is not None:
+            self.mirror.show(self._frame)
+        self.shown.emit()
+
+    def blank(self) -> None:
+        w, h = self.size
+        if w and h:
+            self.show(np.zeros((h, w), np.uint8))
+        else:
+            self._frame = None
+            self.widget.image = None
+            self.widget.update()
+
+    @property
+    def frame(self) -> np.ndarray | None:
+        """The frame last sent (what should be on screen)."""
+        return self._frame
+
+    # --- placement --------------------------------------------------------------------
+    def screen(self) -> QScreen | None:
+        for s in QGuiApplication.screens():
+            if self._screen_key and screen_key(s) == self._screen_key:
+                return s
+        return None
+
+    def open_on(self, screen: QScreen) -> None:
+        """Go fullscreen on ``screen``."""
+        self.screen_name = screen.name()
+        self._screen_key = screen_key(screen)
+        self.lost = False
+        w = self.widget
+        if w.isVisible():
+            w.hide()
+        w.setScreen(screen)
+        w.setGeometry(screen.geometry())
+        w.showFullScreen()
+        handle = w.windowHandle()
+        if handle is not None:
+            handle.setScreen(screen)
+        w.setGeometry(screen.geometry())
+        if QGuiApplication.platformName() != "offscreen":  # offscreen has no stacking order
+            w.raise_()
+            w.activateWindow()
+
+    def put_back(self) -> bool:
+        """Reopen on the remembered screen after it came back; False if it is not there."""
+        scr = self.screen()
+        if scr is None:
+            return False
+        self.open_on(scr)
+        if self._frame is not None and self._frame.shape[1::-1] == tuple(self.size):
+            self.widget.image = frame_to_qimage(self._frame)
+        return True
+
+    def leave_fullscreen(self) -> None:
+        if self.widget.isFullScreen():
+            self.widget.showNormal()
+
+    def close(self) -> None:
+        self.widget.close()
+
+    def is_open(self) -> bool:
+        return self.widget.isVisible()
+
+    def grab_frame(self) -> np.ndarray:
+        """What the window paints, in device pixels, as (H, W, 3) BGR uint8."""
+        img = self.widget.grab().toImage().convertToFormat(QImage.Format.Format_BGR888)
+        h, w = img.height(), img.width()
+        arr = np.frombuffer(img.constBits(), np.uint8, count=img.bytesPerLine() * h).reshape(h, img.bytesPerLine())
+        return arr[:, : 3 * w].reshape(h, w, 3).copy()
+
+    # --- screens coming and going -------------------------------------------------------
+    def _on_screen_removed(self, screen: QScreen) -> None:
+        if self._screen_key and screen_key(screen) == self._screen_key and not self.lost:
+            self.lost = True
+            self.widget.hide()
+            self.screen_lost.emit(self.screen_name)
+
+    def _on_screen_added(self, screen: QScreen) -> None:
+        if self.lost and screen_key(screen) == self._screen_key:
+            self.screen_back.emit(self.screen_name)
+
+    def _on_closed(self) -> None:
+        pass
+
+    def dispose(self) -> None:
+        """Close the window and let it go (disconnects the screen signals)."""
+        app = QGuiApplication.instance()
+        try:
+            app.screenRemoved.disconnect(self._on_screen_removed)
+            app.screenAdded.disconnect(self._on_screen_added)
+        except (RuntimeError, TypeError):
+            pass
+        self.widget.close()
+        self.widget.deleteLater()

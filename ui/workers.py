@@ -1,0 +1,209 @@
+"""Long work off the GUI thread (napari's ``qthreading`` pattern), a live frame
+pump, and a probe that measures how long the GUI thread stalls.
+
+The core's long steps are plain Python functions or generators. A generator
+yields progress (a :class:`Progress`, or a float in [0, 1]) or intermediate
+results, and stops early when the worker is cancelled: the worker checks the
+cancel flag after every ``yield``. Signals are emitted from the worker thread
+and delivered, queued, to slots on the GUI thread; no widget is touched from a
+worker.
+"""
+
+from __future__ import annotations
+
+import inspect
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+from PySide6.QtCore import QElapsedTimer, QObject, QRunnable, QThread, QThreadPool, QTimer, Signal
+
+
+@dataclass(frozen=True)
+class Progress:
+    """What a generator yields to report progress: ``fraction`` in [0, 1] and a message."""
+
+    fraction: float
+    message: str = ""
+
+
+class WorkerSignals(QObject):
+    started = Signal()
+    yielded = Signal(object)
+    progress = Signal(float, str)
+    returned = Signal(object)
+    errored = Signal(object)     # the exception
+    aborted = Signal()           # cancelled before the end
+    finished = Signal()          # always last
+
+
+class Worker(QRunnable):
+    """Run ``func(*args, **kwargs)`` (a function or a generator function) on the thread pool.
+
+    Connect to ``worker.signals`` before :meth:`start`. ``cancel()`` asks a
+    generator to stop at its next ``yield`` (a plain function cannot be
+    interrupted; it runs to its end and its result is dropped).
+    """
+
+    def __init__(self, func: Callable, *args, **kwargs) -> None:
+        super().__init__()
+        self.setAutoDelete(False)
+        self.signals = WorkerSignals()
+        self._func, self._args, self._kwargs = func, args, kwargs
+        self._cancel = threading.Event()
+        self.done = threading.Event()
+
+    def cancel(self) -> None:
+        self._cancel.set()
+
+    @property
+    def cancelled(self) -> bool:
+        return self._cancel.is_set()
+
+    def start(self, pool: QThreadPool | None = None) -> "Worker":
+        (pool or QThreadPool.globalInstance()).start(self)
+        return self
+
+    def run(self) -> None:  # on the worker thread
+        s = self.signals
+        s.started.emit()
+        try:
+            out = self._func(*self._args, **self._kwargs)
+            if inspect.isgenerator(out):
+                result = None
+                while True:
+                    if self._cancel.is_set():
+                        out.close()
+                        s.aborted.emit()
+                        return
+                    try:
+                        item = next(out)
+                    except StopIteration as stop:
+                        result = stop.value
+                        break
+                    if isinstance(item, Progress):
+                        s.progress.emit(float(item.fraction), item.message)
+                    elif isinstance(item, float) and 0.0 <= item <= 1.0:
+                        s.progress.emit(item, "")
+                    else:
+                        s.yielded.emit(item)
+                out = result
+            if self._cancel.is_set():
+                s.aborted.emit()
+            else:
+                s.returned.emit(out)
+        except Exception as exc:  # reported to the GUI, which shows it
+            s.errored.emit(exc)
+        finally:
+            s.finished.emit()
+            self.done.set()
+
+
+def create_worker(func: Callable, *args, **kwargs) -> Worker:
+    return Worker(func, *args, **kwargs)
+
+
+class FramePump(QThread):
+    """Reads a :class:`~app.devices.base.FrameSource` as fast as it delivers, on its own
+    thread, and keeps only the newest frame set (stale frames are dropped, never
+    queued). The GUI pulls it with :meth:`take` from a timer.
+
+    ``before_read`` (optional, called on the pump thread before every read) lets
+    the owner hand work to the device's thread, e.g. the image the virtual
+    projector should show next.
+    """
+
+    failed = Signal(str)
+
+    def __init__(self, source, before_read: Callable[[], None] | None = None, parent=None) -> None:
+        super().__init__(parent)
+        self.source = source
+        self.before_read = before_read
+        self._lock = threading.Lock()
+        self._latest = None
+        self._seq = 0
+        self._taken = 0
+        self._stop = threading.Event()
+        self.read_ms: list[float] = []
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.wait(5000)
+
+    def run(self) -> None:
+        from app.devices.base import DeviceDisconnected
+
+        while not self._stop.is_set():
+            try:
+                if self.before_read is not None:
+                    self.before_read()
+                t0 = time.perf_counter()
+                fs = self.source.read(timeout_s=1.0)
+                self.read_ms.append(1000 * (time.perf_counter() - t0))
+            except TimeoutError:
+                continue
+            except DeviceDisconnected as exc:
+                self.failed.emit(f"the camera went away: {exc}")
+                return
+            except Exception as exc:  # shown to the operator, the pump stops
+                self.failed.emit(f"{type(exc).__name__}: {exc}")
+                return
+            with self._lock:
+                self._latest = fs
+                self._seq += 1
+
+    def take(self):
+        """The newest frame set if one arrived since the last call, else None."""
+        with self._lock:
+            if self._seq == self._taken:
+                return None
+            self._taken = self._seq
+            return self._latest
+
+    @property
+    def frames_read(self) -> int:
+        return self._seq
+
+
+class LagProbe(QObject):
+    """Measures GUI-thread stalls: a timer that should fire every ``interval_ms``
+    records how late each tick comes. ``worst_ms`` is the longest the GUI thread
+    was busy beyond the interval (a stall), ``lags_ms`` every tick's lateness."""
+
+    def __init__(self, interval_ms: int = 5, parent=None) -> None:
+        super().__init__(parent)
+        self.interval_ms = interval_ms
+        self._timer = QTimer(self)
+        self._timer.setInterval(interval_ms)
+        self._timer.timeout.connect(self._tick)
+        self._clock = QElapsedTimer()
+        self._last: float | None = None
+        self.lags_ms: list[float] = []
+
+    def start(self) -> None:
+        self.lags_ms = []
+        self._last = None
+        self._clock.start()
+        self._timer.start()
+
+    def stop(self) -> None:
+        self._timer.stop()
+
+    def _tick(self) -> None:
+        now = self._clock.nsecsElapsed() / 1e6
+        if self._last is not None:
+            self.lags_ms.append(max(0.0, now - self._last - self.interval_ms))
+        self._last = now
+
+    @property
+    def worst_ms(self) -> float:
+        return max(self.lags_ms) if self.lags_ms else 0.0
+
+    def percentile_ms(self, q: float) -> float:
+        return float(np.percentile(self.lags_ms, q)) if self.lags_ms else 0.0
+
+    def summary(self) -> dict[str, Any]:
+        return {"ticks": len(self.lags_ms), "worst_ms": round(self.worst_ms, 2),
+                "p99_ms": round(self.percentile_ms(99), 2), "median_ms": round(self.percentile_ms(50), 2)}
