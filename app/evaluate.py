@@ -1,0 +1,274 @@
+"""Accuracy evaluation on the virtual rig (the paper's section 4.5, automated).
+
+Pipeline (:func:`evaluate`):
+
+1. a virtual rig on the TRUE surface; the area step (:mod:`app.surface.area`) runs
+   with the calibration UNDER TEST (e.g. one estimated by ``omnisurface sim
+   calibrate``), so the plane frame and the correction area are what the app would
+   find with it;
+2. ``n`` target points drawn uniformly (seeded) in the correction area, at least
+   ``4 x`` the dot radius from each other and ``2 x`` from its edge (so every dot
+   is a separate blob);
+3. each target is a dot (anti-aliased disc) in the content; the content is
+   pre-warped with the calibration under test from refined depth frames and shown
+   on the rig's projector;
+4. each dot's landing point: the intensity centroid of its blob in the pre-warped
+   projector image, cast by the rig's own ray caster onto the TRUE surface
+   (``rig.truth.projector_points``), expressed in the plane frame.
+
+Which plane frame: the estimated one, ``T_color_plane``, is defined from camera
+measurements, so it is placed in the rig's world through the TRUE colour-camera
+pose, ``T_world_plane = T_world_color @ T_color_plane``. Errors are measured in
+that plane, orthographically (x, y; the normal component is dropped), as the
+paper does in its Fig. 7.
+
+Error percentage: the paper gives 0.40 % for a 3.13 mm mean / 3.34 mm RMSE error but
+does not say relative to what (its figures imply a reference of about 800 mm). We
+define ``error_pct = 100 * rmse_mm / diagonal_mm``, the RMSE relative to the
+correction area's diagonal (472 mm for the paper's 400 x 250 mm area), and also
+report ``error_pct_of_distance`` relative to the mean distance from the projector to
+the landing points.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from app.warp import ContentGrid, make_warper, pick_step
+from app.warp.geometry import invert_T, transform
+
+DOT_RADIUS_MM = 3.0
+
+
+@dataclass
+class EvalResult:
+    summary: dict
+    targets_mm: np.ndarray     # (n, 2) plane frame
+    landed_mm: np.ndarray      # (n, 2) plane frame, NaN where a dot was not found
+    size_mm: tuple[float, float]
+    warped: np.ndarray | None = None
+    color_view: np.ndarray | None = None
+
+
+def draw_targets(n: int, size_mm: tuple[float, float], seed: int = 0, radius_mm: float = DOT_RADIUS_MM,
+                 max_tries: int = 100000) -> np.ndarray:
+    """``n`` points uniform in ``[2r, W - 2r] x [2r, H - 2r]`` at least ``4r`` apart (seeded
+    rejection sampling). Raises if they do not fit."""
+    rng = np.random.default_rng(seed)
+    W, H = size_mm
+    m = 2 * radius_mm
+    pts: list[np.ndarray] = []
+    tries = 0
+    while len(pts) < n:
+        tries += 1
+        if tries > max_tries:
+            raise ValueError(f"cannot place {n} separate dots of radius {radius_mm} mm in {W:.0f} x {H:.0f} mm")
+        p = np.array([rng.uniform(m, W - m), rng.uniform(m, H - m)])
+        if all(np.hypot(*(p - q)) >= 4 * radius_mm for q in pts):
+            pts.append(p)
+    return np.array(pts).reshape(-1, 2)
+
+
+def dots_content(grid: ContentGrid, targets_mm: np.ndarray, radius_mm: float = DOT_RADIUS_MM) -> np.ndarray:
+    """(h, w) uint8 content: white anti-aliased discs (exact area coverage, 4x4 supersampled edge)."""
+    w, h = grid.size_px
+    ss = 4
+    img = np.zeros((h * ss, w * ss), np.uint8)
+    sx, sy = grid.scale
+    for p in grid.plane_to_px(np.asarray(targets_mm)):
+        # centre in supersampled px (pixel centres: (x + 0.5) * ss - 0.5)
+        c = ((p[0] + 0.5) * ss - 0.5, (p[1] + 0.5) * ss - 0.5)
+        shift = 4
+        cv2.ellipse(img, (int(round(c[0] * 16)), int(round(c[1] * 16))),
+                    (int(round(radius_mm * sx * ss * 16)), int(round(radius_mm * sy * ss * 16))), 0, 0, 360, 255,
+                    thickness=-1, lineType=cv2.LINE_8, shift=shift)
+    return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+
+
+def blob_centroids(warped: np.ndarray, full_map: np.ndarray, grid: ContentGrid, targets_mm: np.ndarray,
+                   radius_mm: float = DOT_RADIUS_MM) -> np.ndarray:
+    """Intensity centroid (u, v) in the projector image of each target's blob (NaN if none).
+
+    Blobs are matched to targets by the content coordinate at their centroid."""
+    img = warped if warped.ndim == 2 else cv2.cvtColor(warped, cv2.COLOR_BGR2GRAY)
+    n_lab, labels, stats, _ = cv2.connectedComponentsWithStats((img > 0).astype(np.uint8), connectivity=8)
+    out = np.full((len(targets_mm), 2), np.nan)
+    tpx = grid.plane_to_px(np.asarray(targets_mm))
+    sx, _ = grid.scale
+    best = np.full(len(targets_mm), np.inf)
+    f = img.astype(np.float64)
+    for k in range(1, n_lab):
+        x, y, w, h, area = stats[k]
+        sl = (slice(y, y + h), slice(x, x + w))
+        m = labels[sl] == k
+        wgt = f[sl] * m
+        s = wgt.sum()
+        if s <= 0:
+            continue
+        vv, uu = np.mgrid[y:y + h, x:x + w]
+        cu, cv = (wgt * uu).sum() / s, (wgt * vv).sum() / s
+        # content coordinate at the blob centre (bilinear in the full map)
+        c = full_map[int(round(cv)), int(round(cu))].astype(np.float64)
+        d = np.hypot(*(tpx - c).T)
+        j = int(np.argmin(d))
+        if d[j] < 2 * radius_mm * sx and d[j] < best[j]:
+            best[j] = d[j]
+            out[j] = (cu, cv)
+    return out
+
+
+def evaluate(cal, surface, method: str = "geometric", points: int = 40, seed: int = 0, config=None,
+             refine_frames: int = 8, aspect: float | None = None, view=None, px_per_mm: float = 5.0,
+             refine_mode: str = "default", capture_view: bool = False, progress=None) -> EvalResult:
+    """Run the evaluation (see the module docstring).
+
+    Args:
+        cal: the calibration under test (:class:`calibration.calfile.Calibration`).
+        surface: a :class:`app.sim.Surface` or a built-in name.
+        config: the rig's :class:`app.sim.RigConfig` (default: full resolution, ``seed``).
+    """
+    from app.sim import RigConfig, VirtualRig
+    from app.surface.area import DEFAULT_ASPECT, detect_projection_area
+    from app.surface.refine import DepthRefiner
+
+    t0 = time.perf_counter()
+    say = progress or (lambda msg: None)
+    cfg = config or RigConfig(seed=seed)
+    rig = VirtualRig(surface, cfg)
+    if tuple(cal.projector.size) != tuple(rig.projector.size):
+        raise ValueError(f"the calibration's projector is {cal.projector.size[0]}x{cal.projector.size[1]} px but the "
+                         f"virtual rig's is {rig.projector.size[0]}x{rig.projector.size[1]}")
+    if cal.depth is None or tuple(cal.depth.size) != tuple(rig.camera.depth_model.size):
+        raise ValueError("the calibration's depth model does not match the virtual rig's depth stream")
+    refiner = DepthRefiner(mode=refine_mode)
+    say("detecting the projection area")
+    area = detect_projection_area(rig.camera, rig.projector, cal, refiner=refiner,
+                                  aspect=aspect or DEFAULT_ASPECT)
+    grid = ContentGrid.for_area(area.size_mm, px_per_mm)
+    targets = draw_targets(points, area.size_mm, seed=seed)
+    content = dots_content(grid, targets)
+    warper = make_warper(cal, area, grid, method=method, view=view, step=pick_step(cal.projector.size, 8))
+    say("refining depth and pre-warping")
+    refiner.reset()
+    surface_mm = None
+    for _ in range(refine_frames):
+        surface_mm = refiner.refine(rig.camera.read().depth_mm)
+    warper.update(surface_mm)
+    warped = warper.apply(content)
+    rig.projector.show(warped)
+    color_view = rig.camera.read().color if capture_view else None
+    uv = blob_centroids(warped, warper.full_map(), grid, targets)
+    found = np.all(np.isfinite(uv), axis=1)
+    landed = np.full_like(targets, np.nan)
+    T_world_plane = rig.config.T_world_color @ area.T_color_plane
+    dist = np.full(len(targets), np.nan)
+    if found.any():
+        Pw = rig.truth.projector_points(uv[found, 0], uv[found, 1])
+        Pp = transform(invert_T(T_world_plane), Pw)
+        landed[found] = Pp[:, :2]
+        dist[found] = np.linalg.norm(Pw - rig.config.T_world_proj[:3, 3], axis=1)
+    err = np.linalg.norm(landed - targets, axis=1)
+    ok = np.isfinite(err)
+    n_ok = int(ok.sum())
+    W, H = area.size_mm
+    diag = math.hypot(W, H)
+    if n_ok:
+        e = err[ok]
+        rmse = float(np.sqrt(np.mean(e * e)))
+        summary_err = {"rmse_mm": rmse, "mean_mm": float(e.mean()), "max_mm": float(e.max()),
+                       "median_mm": float(np.median(e)), "error_pct": 100.0 * rmse / diag,
+                       "error_pct_of_distance": 100.0 * rmse / float(np.nanmean(dist))}
+    else:
+        summary_err = {"rmse_mm": None, "mean_mm": None, "max_mm": None, "median_mm": None, "error_pct": None,
+                       "error_pct_of_distance": None}
+    summary = {
+        **summary_err,
+        "n": n_ok,
+        "n_requested": int(points),
+        "n_missed": int(points - n_ok),
+        "method": method,
+        "surface": rig.surface.name,
+        "seed": int(seed),
+        "correction_area_mm": [W, H],
+        "error_pct_definition": "100 * rmse_mm / diagonal of the correction area",
+        "cross_check_max_mm": area.report.get("cross_check_max_mm"),
+        "plane_fit_rms_mm": area.report["plane_fit"]["rms_mm"],
+        "resolution_scale": float(cfg.projector.size[0] / 1920.0),
+        "calibration_device": dict(cal.device),
+        "elapsed_s": round(time.perf_counter() - t0, 2),
+    }
+    return EvalResult(summary=summary, targets_mm=targets, landed_mm=landed, size_mm=area.size_mm,
+                      warped=warped, color_view=color_view)
+
+
+# --- the paper's Fig. 7 ------------------------------------------------------------------------
+
+def _dashed(img, p, q, color, dash=6, gap=4, thickness=1):
+    p = np.asarray(p, float)
+    q = np.asarray(q, float)
+    L = float(np.hypot(*(q - p)))
+    if L < 1e-6:
+        return
+    d = (q - p) / L
+    s = 0.0
+    while s < L:
+        a = p + d * s
+        b = p + d * min(L, s + dash)
+        cv2.line(img, (int(round(a[0] * 16)), int(round(a[1] * 16))), (int(round(b[0] * 16)), int(round(b[1] * 16))),
+                 color, thickness, cv2.LINE_AA, shift=4)
+        s += dash + gap
+
+
+def fig7_plot(targets_mm: np.ndarray, landed_mm: np.ndarray, size_mm: tuple[float, float], title: str = "",
+              px_per_mm: float = 2.0, exaggerate: float = 1.0) -> np.ndarray:
+    """The paper's Fig. 7 as a BGR image: targets (green), landed points (red), grey
+    dashed lines between, over the correction area in mm (x right, y up).
+
+    ``exaggerate`` scales the error vectors for visibility (1 = true scale; the
+    legend says so)."""
+    W, H = size_mm
+    ml, mr, mt, mb = 70, 30, 50, 60
+    cw, ch = int(round(W * px_per_mm)), int(round(H * px_per_mm))
+    img = np.full((ch + mt + mb, cw + ml + mr, 3), 255, np.uint8)
+
+    def to_px(p):
+        return np.array([ml + p[0] * px_per_mm, mt + (H - p[1]) * px_per_mm])
+
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    grey = (150, 150, 150)
+    step = 50 if max(W, H) > 150 else 10
+    for x in np.arange(0, W + 1e-6, step):
+        a = to_px((x, 0))
+        cv2.line(img, (int(a[0]), mt), (int(a[0]), mt + ch), (235, 235, 235), 1)
+        cv2.putText(img, f"{x:.0f}", (int(a[0]) - 12, mt + ch + 20), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    for y in np.arange(0, H + 1e-6, step):
+        a = to_px((0, y))
+        cv2.line(img, (ml, int(a[1])), (ml + cw, int(a[1])), (235, 235, 235), 1)
+        cv2.putText(img, f"{y:.0f}", (ml - 40, int(a[1]) + 5), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.rectangle(img, (ml, mt), (ml + cw, mt + ch), (0, 0, 0), 1)
+    cv2.putText(img, "X (mm)", (ml + cw // 2 - 25, mt + ch + 45), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "Y (mm)", (5, mt - 15), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    if title:
+        cv2.putText(img, title, (ml, 25), font, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+    T = np.asarray(targets_mm)
+    L = np.asarray(landed_mm)
+    for t, l in zip(T, L):
+        if np.all(np.isfinite(l)):
+            _dashed(img, to_px(t), to_px(t + exaggerate * (l - t)), grey)
+    for t in T:
+        pt = to_px(t)
+        cv2.circle(img, (int(round(pt[0] * 16)), int(round(pt[1] * 16))), 5 * 16, (0, 160, 0), -1, cv2.LINE_AA,
+                   shift=4)
+    for t, l in zip(T, L):
+        if np.all(np.isfinite(l)):
+            pl = to_px(t + exaggerate * (l - t))
+            cv2.circle(img, (int(round(pl[0] * 16)), int(round(pl[1] * 16))), 3 * 16, (0, 0, 220), -1,
+                       cv2.LINE_AA, shift=4)
+    legend = "green: target, red: projected" + (f" (error x{exaggerate:g})" if exaggerate != 1 else "")
+    cv2.putText(img, legend, (ml + cw - 330, 25), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    return img

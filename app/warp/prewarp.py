@@ -1,0 +1,283 @@
+"""The pre-warp: from a refined depth frame and the calibration, the projector image
+that makes content land undistorted on the real surface.
+
+Geometric method (default), per depth frame:
+
+1. for a coarse grid of projector pixels (every ``step`` px; their rays are fixed by
+   the calibration and computed once), intersect the ray with the refined surface
+   (:func:`app.warp.intersect.intersect_rays`: march + Illinois refinement, first
+   crossing, misses and rays leaving the depth view give no content);
+2. map each surface point to content coordinates with a viewing model:
+   :class:`Orthographic` (along the plane normal: what someone facing the surface
+   sees, and what the paper's mm error measures) or :class:`Perspective` (from an
+   eye position in the plane frame);
+3. upsample the coarse map to every projector pixel (``cv2.resize``, bilinear,
+   aligned so coarse samples sit at the centres of ``step x step`` blocks), convert
+   it to fixed-point maps (``cv2.convertMaps``) and resample the content with one
+   ``cv2.remap``; outside the content (the correction area) the projector shows black.
+
+The paper's method (``method="paper"``) is :class:`PaperWarper`.
+"""
+
+from __future__ import annotations
+
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from app.warp.geometry import invert_T, pixel_rays, project, transform
+from app.warp.intersect import DepthMapSurface, intersect_rays
+
+OUTSIDE = -1.0e6   # map value of projector pixels that show nothing (far outside any content)
+
+
+@dataclass(frozen=True)
+class Orthographic:
+    """View along the plane normal: a surface point shows the content at its (x, y)."""
+
+    def to_plane(self, P: np.ndarray) -> np.ndarray:
+        return P[:, :2]
+
+
+@dataclass(frozen=True)
+class Perspective:
+    """A viewer's eye at ``eye_mm`` (plane frame, z > 0): a surface point shows the
+    content the eye would see there if the surface were the plane z = 0."""
+
+    eye_mm: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        if not (len(self.eye_mm) == 3 and self.eye_mm[2] > 0):
+            raise ValueError(f"the eye must be in front of the plane (z > 0 mm), got {self.eye_mm}")
+
+    def to_plane(self, P: np.ndarray) -> np.ndarray:
+        E = np.asarray(self.eye_mm, np.float64)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = E[2] / (E[2] - P[:, 2])
+        s = np.where(s > 0, s, np.nan)
+        return E[:2] + s[:, None] * (P[:, :2] - E[:2])
+
+
+@dataclass(frozen=True)
+class ContentGrid:
+    """Content pixels over the correction area: ``size_px`` (w, h) over ``size_mm``
+    (w, h); pixel (col, row) centre is at plane ``x = (col + 0.5) / sx``,
+    ``y = height_mm - (row + 0.5) / sy`` (content rows go down, plane y goes up)."""
+
+    size_mm: tuple[float, float]
+    size_px: tuple[int, int]
+
+    @classmethod
+    def for_area(cls, size_mm, px_per_mm: float = 5.0) -> "ContentGrid":
+        w, h = float(size_mm[0]), float(size_mm[1])
+        return cls((w, h), (max(1, int(round(w * px_per_mm))), max(1, int(round(h * px_per_mm)))))
+
+    @property
+    def scale(self) -> tuple[float, float]:
+        return self.size_px[0] / self.size_mm[0], self.size_px[1] / self.size_mm[1]
+
+    def plane_to_px(self, xy: np.ndarray) -> np.ndarray:
+        sx, sy = self.scale
+        return np.stack([xy[..., 0] * sx - 0.5, (self.size_mm[1] - xy[..., 1]) * sy - 0.5], axis=-1)
+
+    def px_to_plane(self, uv: np.ndarray) -> np.ndarray:
+        sx, sy = self.scale
+        return np.stack([(uv[..., 0] + 0.5) / sx, self.size_mm[1] - (uv[..., 1] + 0.5) / sy], axis=-1)
+
+
+def _coarse_grid(size: tuple[int, int], step: int):
+    """Coarse projector sample positions at the centres of step x step blocks, or the
+    pixel grid with a remap-based upsample when the size is not a multiple of step."""
+    w, h = size
+    nx, ny = -(-w // step), -(-h // step)
+    us = (np.arange(nx) + 0.5) * step - 0.5
+    vs = (np.arange(ny) + 0.5) * step - 0.5
+    return us, vs, (w % step == 0 and h % step == 0)
+
+
+class _MapBase:
+    """Shared machinery: the coarse map -> fixed-point full-resolution maps -> remap."""
+
+    def __init__(self, cal, area, grid: ContentGrid, step: int = 8) -> None:
+        if cal.depth is None:
+            raise ValueError("the calibration has no depth camera model: the warp needs it")
+        self.cal = cal
+        self.area = area
+        self.grid = grid
+        self.step = int(step)
+        if self.step < 1:
+            raise ValueError(f"step must be >= 1 px, got {step}")
+        self.proj_size = tuple(cal.projector.size)
+        self.us, self.vs, self._aligned = _coarse_grid(self.proj_size, self.step)
+        w, h = self.proj_size
+        if not self._aligned:
+            xs = (np.arange(w, dtype=np.float32) + 0.5) / self.step - 0.5
+            ys = (np.arange(h, dtype=np.float32) + 0.5) / self.step - 0.5
+            self._up_x, self._up_y = np.meshgrid(xs, ys)
+        self.T_plane_depth = invert_T(area.T_color_plane) @ cal.T_color_depth
+        self.T_depth_proj = invert_T(cal.T_color_depth) @ invert_T(cal.T_proj_color)
+        self.coarse = None          # (ny, nx, 2) float32 content px, OUTSIDE where nothing
+        self.coarse_plane = None    # (ny, nx, 3) surface points in the plane frame (NaN on a miss)
+        self.map1 = self.map2 = None
+        self._full = None
+
+    def _finish(self, content_px: np.ndarray) -> None:
+        ny, nx = len(self.vs), len(self.us)
+        c = np.where(np.isfinite(content_px), content_px, OUTSIDE).astype(np.float32).reshape(ny, nx, 2)
+        self.coarse = c
+        w, h = self.proj_size
+        if self._aligned:
+            self._full = cv2.resize(c, (w, h), dst=self._full, interpolation=cv2.INTER_LINEAR)
+        else:
+            self._full = cv2.remap(c, self._up_x, self._up_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        self.map1, self.map2 = cv2.convertMaps(self._full, None, cv2.CV_16SC2)
+
+    def apply(self, content: np.ndarray, dst: np.ndarray | None = None) -> np.ndarray:
+        """The projector image: ``content`` (the grid's size) resampled through the map."""
+        if self.map1 is None:
+            raise RuntimeError("no warp yet: call update() with a surface first")
+        gw, gh = self.grid.size_px
+        if content.shape[:2] != (gh, gw):
+            raise ValueError(f"content must be {gw}x{gh} px (the content grid), got {content.shape[1]}x"
+                             f"{content.shape[0]}")
+        return cv2.remap(content, self.map1, self.map2, cv2.INTER_LINEAR, dst=dst,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+    def full_map(self) -> np.ndarray:
+        """(H, W, 2) float32 content pixel coordinates of every projector pixel."""
+        return self._full
+
+
+class GeometricWarper(_MapBase):
+    """Ray-surface intersection pre-warp (see the module docstring).
+
+    Args:
+        cal: the calibration (projector, camera, depth models and transforms).
+        area: the :class:`~app.surface.area.ProjectionArea` (plane frame, correction area).
+        grid: content pixels over the correction area.
+        view: :class:`Orthographic` (default) or :class:`Perspective`.
+        step: coarse grid spacing in projector px.
+    """
+
+    method = "geometric"
+
+    def __init__(self, cal, area, grid: ContentGrid, view=None, step: int = 8) -> None:
+        super().__init__(cal, area, grid, step)
+        self.view = view or Orthographic()
+        uu, vv = np.meshgrid(self.us, self.vs)
+        d_proj = pixel_rays(cal.projector, uu, vv).reshape(-1, 3)
+        self.ray_o = self.T_depth_proj[:3, 3].copy()
+        self.ray_d = d_proj @ self.T_depth_proj[:3, :3].T
+
+    def update(self, surface_mm: np.ndarray) -> None:
+        """Recompute the map for a refined depth frame (h, w) float32 mm."""
+        surf = DepthMapSurface(surface_mm, self.cal.depth.K, self.cal.depth.dist)
+        P = intersect_rays(surf, self.ray_o, self.ray_d)
+        Pp = transform(self.T_plane_depth, P)
+        self.coarse_plane = Pp.reshape(len(self.vs), len(self.us), 3)
+        xy = self.view.to_plane(Pp)
+        self._finish(self.grid.plane_to_px(xy))
+
+
+class PaperWarper(_MapBase):
+    """The paper's pre-warp (Omnisurface, sec. 3.3, eq. 2), as we read it.
+
+    The paper: "the proposed system needs to produce an equivalent opposite surface
+    D'' of the given depth data D' ... calculated the minimum depth Dmin and maximum
+    depth Dmax for each of the depth values greater than zero ...
+    D''[i, j] = Dmax - (D[i, j] - Dmin) ... the opposite surface D'' is considered as
+    coordinate depth data P_w and generates a 3D point-cloud using the pinhole camera
+    model. The 2D view of this point-cloud is our expected pre-warped image P'_i".
+
+    Our reading, step by step:
+
+    * ``D`` is the refined depth frame (Z along the depth camera's axis), restricted to
+      the projection area (sec. 4.3: "used the depth array of this specific area"):
+      depth pixels whose ray meets the reference plane inside the correction area.
+      ``Dmin``, ``Dmax`` are taken over those pixels with ``D > 0``.
+    * Each such depth pixel carries the content pixel the original image puts there:
+      the paper fits the image to the correction area as the depth camera sees it; we
+      use the metric equivalent, the content at the point where the pixel's ray meets
+      the reference plane (on a flat surface facing the camera both are the same).
+    * "Coordinate depth": the pixel is back-projected through the depth camera's
+      pinhole model at depth ``D''`` instead of ``D``, giving the opposite point cloud.
+    * "The 2D view of this point-cloud": the cloud is projected into the projector
+      with its pinhole model (eq. 1: K [R|t], here the calibration's projector
+      intrinsics, distortion and pose), so each projector pixel shows the content
+      carried by the cloud point that lands on it. We resample that scattered map
+      onto the coarse projector grid by linear interpolation over a Delaunay
+      triangulation (instead of splatting points), then use the same upsampling and
+      single remap as the geometric method.
+
+    On a surface perpendicular to the camera's axis ``D'' = D`` and this is exact;
+    where depth varies (relief, or a plane seen at an angle, since ``D`` is measured
+    along the camera axis and not the normal) it is an approximation: see
+    ``docs/accuracy.md`` for what it costs.
+    """
+
+    method = "paper"
+
+    def __init__(self, cal, area, grid: ContentGrid, step: int = 8, subsample: int = 2) -> None:
+        super().__init__(cal, area, grid, step)
+        self.subsample = int(subsample)
+        w, h = cal.depth.size
+        uu, vv = np.meshgrid(np.arange(0, w, self.subsample, dtype=np.float64),
+                             np.arange(0, h, self.subsample, dtype=np.float64))
+        self._pix = (vv.astype(int), uu.astype(int))
+        rays = pixel_rays(cal.depth, uu, vv).reshape(-1, 3)          # (x, y, 1), depth frame
+        # where each depth ray meets the reference plane (plane frame z = 0)
+        T = self.T_plane_depth
+        o = T[:3, 3]
+        d = rays @ T[:3, :3].T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = -o[2] / d[:, 2]
+        xy = o[:2] + s[:, None] * d[:, :2]
+        W, H = area.size_mm
+        self._inside = (s > 0) & (xy[:, 0] >= 0) & (xy[:, 0] <= W) & (xy[:, 1] >= 0) & (xy[:, 1] <= H)
+        self._rays = rays[self._inside]
+        self._content_px = grid.plane_to_px(xy[self._inside])
+        self._T_proj_depth = cal.T_proj_color @ cal.T_color_depth
+        uu, vv = np.meshgrid(self.us, self.vs)
+        self._query = np.stack([uu.ravel(), vv.ravel()], axis=1)
+        self.d_min = self.d_max = float("nan")
+
+    def update(self, surface_mm: np.ndarray) -> None:
+        from scipy.interpolate import LinearNDInterpolator
+
+        D = np.asarray(surface_mm, np.float64)[self._pix].reshape(-1)[self._inside]
+        ok = D > 0
+        if ok.sum() < 3:
+            self._finish(np.full((self._query.shape[0], 2), np.nan))
+            return
+        self.d_min, self.d_max = float(D[ok].min()), float(D[ok].max())
+        D2 = self.d_max - (D[ok] - self.d_min)                      # eq. 2
+        P = self._rays[ok] * D2[:, None]                              # coordinate depth -> point cloud
+        u, v = project(self.cal.projector, transform(self._T_proj_depth, P))
+        good = np.isfinite(u) & np.isfinite(v)
+        pts = np.stack([u[good], v[good]], axis=1)
+        interp = LinearNDInterpolator(pts, self._content_px[ok][good], fill_value=np.nan)
+        self._finish(interp(self._query))
+
+
+def make_warper(cal, area, grid: ContentGrid, method: str = "geometric", view=None, step: int = 8):
+    if method == "geometric":
+        return GeometricWarper(cal, area, grid, view=view, step=step)
+    if method == "paper":
+        if view is not None and not isinstance(view, Orthographic):
+            raise ValueError("the paper's method has no viewing model (it is orthographic by construction)")
+        return PaperWarper(cal, area, grid, step=step)
+    raise ValueError(f"unknown warp method {method!r} (geometric or paper)")
+
+
+def pick_step(size: tuple[int, int], target: int = 8) -> int:
+    """A coarse-grid step near ``target`` that divides both sides (for the aligned resize)."""
+    w, h = size
+    for s in sorted(range(2, 4 * target + 1), key=lambda s: abs(s - target)):
+        if w % s == 0 and h % s == 0:
+            return s
+    return target
+
+
+
