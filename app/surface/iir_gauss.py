@@ -74,6 +74,11 @@ def iir_gaussian_1d(x: np.ndarray, sigma: float, axis: int = -1) -> np.ndarray:
         return np.moveaxis(x.copy(), -1, axis)
     den = np.array([1.0, -a[0], -a[1], -a[2]], dt)
     num = np.array([B], dt)
+    # the filter has unit gain, so G(x) = G(x - c) + c for c constant along the axis:
+    # filtering deviations from each line's first sample keeps float32 precise
+    # (depths of ~500 mm would otherwise lose ~0.03 mm at sigma 8)
+    c = x[..., :1].copy()
+    x = x - c
     x0 = x[..., 0]
     w, _ = lfilter(num, den, x, axis=-1, zi=_zi(a, x0, x0, x0).astype(dt))
     xn = x[..., -1:]
@@ -85,7 +90,9 @@ def iir_gaussian_1d(x: np.ndarray, sigma: float, axis: int = -1) -> np.ndarray:
     yb = d @ M.T.astype(dt) + xn          # y[N], y[N+1], y[N+2]
     rev = w[..., ::-1]
     y, _ = lfilter(num, den, rev, axis=-1, zi=_zi(a, yb[..., 0], yb[..., 1], yb[..., 2]).astype(dt))
-    return np.moveaxis(y[..., ::-1], -1, axis)
+    y = y[..., ::-1]
+    y += c
+    return np.moveaxis(y, -1, axis)
 
 
 def iir_gaussian(img: np.ndarray, sigma: float | tuple[float, float]) -> np.ndarray:

@@ -27,11 +27,14 @@ Two modes behind one object (``docs/depth-refinement.md`` has the measurements):
        the recursive-filter domain transform (Gastal & Oliveira 2011,
        ``cv2.ximgproc.dtFilter``, mode DTF_RF: an edge-aware first-order
        recursive filter, cost independent of sigma) guided by the depth itself
-       with its holes pre-filled by a recursive-Gaussian normalized convolution,
-       so depth steps larger than a few ``edge_mm`` stop the smoothing and step
-       edges stay steps. ``edge_mm=None`` uses the recursive Gaussian instead
+       with its holes pre-filled (``hole_fill``: the mean of a recursive-Gaussian
+       normalized convolution and the farthest depth around), so depth steps
+       larger than a few ``edge_mm`` stop the smoothing and step edges stay steps. ``edge_mm=None`` uses the recursive Gaussian instead
        (no edge preservation; for comparison).
-    4. Upsampling back to the input size (bilinear).
+    4. Upsampling back to the input size: bilinear, except that a valid input
+       pixel whose bilinear value departs from its own measurement by more than
+       the change threshold (a depth step) takes the nearest-valued of the 3x3
+       coarse pixels around it, so steps stay steps.
 
 Input: (h, w) float depth in mm, 0 (or NaN, or negative) = invalid. Output:
 (h, w) float32 mm with every pixel filled, or all zeros when the frame has no
@@ -50,8 +53,8 @@ _MODES = ("default", "paper")
 _DEFAULTS = {
     "paper": {"sigma_px": 2.0, "decimate": 1},
     "default": {"sigma_px": 3.0, "decimate": 4, "edge_mm": 8.0, "dt_iters": 2, "temporal_frames": 8,
-                "change_mm": 2.5, "change_rel": 0.004, "persist_frames": 5, "guide_sigma_px": 12.0,
-                "hole_fill": "smooth"},
+                "change_mm": 2.5, "change_rel": 0.004, "persist_frames": 5, "guide_sigma_px": 12.0, "step_mm": 12.0,
+                "hole_fill": "mid"},
 }
 
 
@@ -66,7 +69,9 @@ class DepthRefiner:
     Gaussian), ``dt_iters``, ``temporal_frames`` (1 = no temporal filter),
     ``change_mm`` and ``change_rel`` (reset threshold ``change_mm + change_rel * z``),
     ``persist_frames`` (how long a pixel without measurement keeps its state),
-    ``guide_sigma_px`` (scale of the hole pre-fill of the guide).
+    ``guide_sigma_px`` (scale of the hole pre-fill of the guide), ``step_mm``
+    (smallest depth step the decimated upsampling keeps sharp), ``hole_fill``
+    (``"mid"``, ``"smooth"`` or ``"far"``).
     """
 
     def __init__(self, mode: str = "default", **params) -> None:
@@ -86,7 +91,7 @@ class DepthRefiner:
         if mode == "default":
             if p["edge_mm"] is not None and not (np.isfinite(p["edge_mm"]) and p["edge_mm"] > 0):
                 raise ValueError(f"edge_mm must be a positive number or None, got {p['edge_mm']!r}")
-            if p["hole_fill"] not in ("smooth", "far"):
+            if p["hole_fill"] not in ("smooth", "far", "mid"):
                 raise ValueError(f"hole_fill must be 'smooth' or 'far', got {p['hole_fill']!r}")
             if int(p["temporal_frames"]) < 1:
                 raise ValueError(f"temporal_frames must be >= 1, got {p['temporal_frames']!r}")
@@ -147,7 +152,8 @@ class DepthRefiner:
         sig = max(p["sigma_px"] / f, 0.5)
         out = self._normalized_smooth(mean, conf, sig, max(p["guide_sigma_px"] / f, 0.5))
         if f > 1:
-            out = _upsample_edges(out, f, z, valid, np.float32(p["change_mm"]), np.float32(p["change_rel"]))
+            out = _upsample_edges(out, f, z, valid, np.float32(p["change_mm"]), np.float32(p["change_rel"]),
+                                  np.float32(p["step_mm"]))
         return out
 
     def _temporal(self, m: np.ndarray, mv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -174,20 +180,22 @@ class DepthRefiner:
 
     def _fill_guide(self, z, conf, have, guide_sigma) -> np.ndarray:
         """The guide of the edge-preserving filter, with its holes filled: by a
-        recursive-Gaussian normalized convolution (``hole_fill="smooth"``) or by the
-        farthest depth around (``"far"``: occlusion shadows lie on the background
-        side of a step), then the median where neither reaches."""
-        if self.params["hole_fill"] == "far":
-            g = _far_fill(z, have)
-            miss = g <= 0
-        else:
-            g, miss = z, ~have
-        if miss.any():
-            nd = iir_gaussian(np.stack([z * conf, conf]), guide_sigma)
-            fill = np.divide(nd[0], nd[1], out=np.zeros_like(nd[0]), where=nd[1] > 1e-6)
-            fill[nd[1] <= 1e-6] = np.median(z[have])
-            g = np.where(miss, fill, g)
-        return g.astype(np.float32)
+        recursive-Gaussian normalized convolution (``hole_fill="smooth"``, the median
+        where even that does not reach), by the farthest depth around (``"far"``:
+        occlusion shadows lie on the background side of a step), or by the mean of
+        the two (``"mid"``, the default: the best of the three on the rig's
+        surfaces together, see docs/depth-refinement.md)."""
+        mode = self.params["hole_fill"]
+        nd = iir_gaussian(np.stack([z * conf, conf]), guide_sigma)
+        smooth = np.divide(nd[0], nd[1], out=np.zeros_like(nd[0]), where=nd[1] > 1e-6)
+        smooth[nd[1] <= 1e-6] = np.median(z[have])
+        if mode == "smooth":
+            return np.where(have, z, smooth).astype(np.float32)
+        far = _far_fill(z, have)
+        far = np.where(far > 0, far, smooth)
+        if mode == "far":
+            return far.astype(np.float32)
+        return np.where(have, z, 0.5 * (far + smooth)).astype(np.float32)
 
     def _normalized_smooth(self, z: np.ndarray, conf: np.ndarray, sigma: float, guide_sigma: float) -> np.ndarray:
         have = conf > 0
@@ -236,19 +244,25 @@ def _upsample(img: np.ndarray, f: int, shape: tuple[int, int]) -> np.ndarray:
     return np.ascontiguousarray(out[:h, :w], dtype=np.float32)
 
 
-def _upsample_edges(coarse: np.ndarray, f: int, z: np.ndarray, valid: np.ndarray, thr_mm, thr_rel) -> np.ndarray:
+def _upsample_edges(coarse: np.ndarray, f: int, z: np.ndarray, valid: np.ndarray, thr_mm, thr_rel,
+                    step_mm) -> np.ndarray:
     """Bilinear upsampling, except at depth steps: a valid input pixel whose bilinear
-    value is more than ``thr_mm + thr_rel * z`` from its own measurement takes the
-    coarse value (of the 3x3 coarse pixels around it) nearest that measurement, so a
-    step stays a step instead of a ramp f pixels wide."""
+    value is more than ``thr_mm + thr_rel * z`` from its own measurement, next to
+    coarse pixels whose depths span more than ``step_mm`` (a step, not noise), takes
+    the coarse value (of the 3x3 coarse pixels around it) nearest that measurement,
+    so a step stays a step instead of a ramp f pixels wide."""
     h, w = z.shape
     out = _upsample(coarse, f, (h, w))
+    kernel = np.ones((3, 3), np.uint8)
+    span = cv2.dilate(coarse, kernel) - cv2.erode(coarse, kernel)
     bad = valid & (np.abs(out - z) > thr_mm + thr_rel * z)
     ys, xs = np.nonzero(bad)
     if ys.size == 0:
         return out
     ch, cw = coarse.shape
-    cy, cx = ys // f, xs // f
+    cy, cx = np.minimum(ys // f, ch - 1), np.minimum(xs // f, cw - 1)
+    keep = span[cy, cx] > step_mm
+    ys, xs, cy, cx = ys[keep], xs[keep], cy[keep], cx[keep]
     zr = z[ys, xs]
     best = out[ys, xs]
     err = np.abs(best - zr)
