@@ -104,12 +104,15 @@ def export_rig_recording(rig, path: str | Path, frames: int, *, overwrite: bool 
         depth_s.start(lambda f: None)
         color_s.start(lambda f: None)
         dvs, cvs = dprof.as_video_stream_profile(), cprof.as_video_stream_profile()
-        t0 = time.perf_counter()
+        t0 = None
         for i in range(frames):
             if before_frame is not None:
                 before_frame(i)
             fs = cam.read()
             if paced:
+                # frame i is written 1/fps after frame i - 1 or later (the first frame of a
+                # scene also builds the rig's geometry, so the clock starts after it)
+                t0 = time.perf_counter() if t0 is None else t0
                 wait = t0 + i / fps - time.perf_counter()
                 if wait > 0:
                     time.sleep(wait)

@@ -14,6 +14,7 @@ colour -> BGR uint8, depth -> uint16 device units, timestamps in ms.
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -180,9 +181,12 @@ class RealSenseSource:
         bag: play this ``.db3``/``.bag`` recording instead of a camera.
         real_time: playback at the recorded pace (True) or as fast as the caller reads (False).
         loop: restart the recording at its end instead of raising :class:`RecordingEnded`.
-        align: ``"none"`` (depth in its own frame) or ``"color"`` (librealsense's align: depth
-            registered to the colour camera; then ``depth_model`` is the colour model and
-            ``T_color_depth`` the identity).
+        align: ``"none"`` (depth in its own frame), ``"color"`` (librealsense's ``align``:
+            depth registered to the colour camera; fast, but librealsense keeps the depth
+            camera's Z values instead of Z in the colour frame) or ``"own"``
+            (:class:`~app.devices.realsense.registration.DepthRegistration`: Z in the colour
+            frame; slower). With either, ``depth_model`` is the colour model and
+            ``T_color_depth`` the identity.
         record_to: also record the live streams to this file (librealsense's recorder).
     """
 
@@ -191,8 +195,8 @@ class RealSenseSource:
                  record_to: str | Path | None = None) -> None:
         rs = load_pyrealsense2()
         self._rs = rs
-        if align not in ("none", "color"):
-            raise ValueError(f"align must be 'none' or 'color', got {align!r}")
+        if align not in ("none", "color", "own"):
+            raise ValueError(f"align must be 'none', 'color' or 'own', got {align!r}")
         self.streams = streams or StreamConfig()
         self.bag = Path(bag) if bag is not None else None
         self.loop = bool(loop)
@@ -210,7 +214,9 @@ class RealSenseSource:
         if self.bag is not None:
             if not self.bag.is_file():
                 raise FileNotFoundError(f"recording {self.bag} does not exist")
-            cfg.enable_device_from_file(str(self.bag), repeat_playback=self.loop)
+            # looping is done here (restart at the end): librealsense's own repeat pairs the
+            # restarted depth frames with the previous pass's last colour frame
+            cfg.enable_device_from_file(str(self.bag), repeat_playback=False)
             # a recording holds what it holds: take its depth and colour streams as recorded
             cfg.enable_all_streams()
         else:
@@ -238,6 +244,10 @@ class RealSenseSource:
                 cfg.enable_record_to_file(str(self.record_to))
         pipe = rs.pipeline()
         try:
+            if self.bag is not None:
+                # pace the playback before it starts: set after start, the first frames play in
+                # real time and the pipeline can drop them
+                cfg.resolve(rs.pipeline_wrapper(pipe)).get_device().as_playback().set_real_time(self.real_time)
             profile = pipe.start(cfg)
         except RuntimeError as exc:
             what = f"recording {self.bag}" if self.bag is not None else "the camera"
@@ -274,7 +284,12 @@ class RealSenseSource:
         self._color_sensor = self._find_color_sensor(dev)
         self._color_format = cprof.format()
         self._align = rs.align(rs.stream.color) if self.align_mode == "color" else None
-        if self._align is not None:
+        self._register = None
+        if self.align_mode == "own":
+            from app.devices.realsense.registration import DepthRegistration
+
+            self._register = DepthRegistration(self.raw_depth_model, self.color_model, self.raw_T_color_depth)
+        if self.align_mode != "none":
             self.depth_model = self.color_model
             self.T_color_depth = np.eye(4)
         else:
@@ -293,13 +308,12 @@ class RealSenseSource:
         if self.closed:
             raise DeviceDisconnected("the RealSense source is closed")
         rs = self._rs
-        ms = max(1, int(round(timeout_s * 1000)))
-        try:
-            ok, fs = self._pipe.try_wait_for_frames(ms)
-        except RuntimeError as exc:
-            raise DeviceDisconnected(f"{self.identity.name} {self.identity.serial}: {exc}") from None
-        if not ok:
-            if self._playback is not None and self._playback.current_status() == rs.playback_status.stopped:
+        fs = self._wait(timeout_s)
+        if fs is None and self._playback is not None and self.loop:
+            self._restart()
+            fs = self._wait(timeout_s)
+        if fs is None:
+            if self._playback is not None and self._ended():
                 raise RecordingEnded(f"recording {self.bag} ended")
             if self.bag is None and not self._device_connected():
                 raise DeviceDisconnected(f"{self.identity.name} {self.identity.serial} was disconnected")
@@ -310,6 +324,9 @@ class RealSenseSource:
         if not d or not c:
             raise TimeoutError("an incomplete frame set arrived (depth or colour missing)")
         depth = np.array(d.get_data(), dtype=np.uint16, copy=True)
+        if self._register is not None:
+            z = self._register(depth.astype(np.float32) * np.float32(self.depth_unit_mm))
+            depth = np.clip(np.round(z / np.float32(self.depth_unit_mm)), 0, 65535).astype(np.uint16)
         color = np.array(c.get_data(), dtype=np.uint8, copy=True)
         if self._color_format == rs.format.rgb8:
             color = np.ascontiguousarray(color[..., ::-1])
@@ -318,6 +335,33 @@ class RealSenseSource:
         return FrameSet(color=color, depth_raw=depth, depth_unit_mm=self.depth_unit_mm,
                         color_timestamp_ms=float(c.get_timestamp()), depth_timestamp_ms=float(d.get_timestamp()),
                         color_frame_number=int(c.get_frame_number()), depth_frame_number=int(d.get_frame_number()))
+
+    def _ended(self) -> bool:
+        return self._playback.current_status() == self._rs.playback_status.stopped
+
+    def _wait(self, timeout_s: float):
+        """The next frame set within ``timeout_s``, or None; a recording that has ended
+        answers at once instead of after the whole timeout."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            step = left if self._playback is None else min(left, 0.05)
+            try:
+                ok, fs = self._pipe.try_wait_for_frames(max(1, int(round(step * 1000))))
+            except RuntimeError as exc:
+                raise DeviceDisconnected(f"{self.identity.name} {self.identity.serial}: {exc}") from None
+            if ok:
+                return fs
+            if time.monotonic() >= deadline or (self._playback is not None and self._ended()):
+                return None
+
+    def _restart(self) -> None:
+        """Play the recording again from its start (``loop``)."""
+        try:
+            self._pipe.stop()
+        except RuntimeError:
+            pass
+        self._start(None)
 
     def _device_connected(self) -> bool:
         rs = self._rs
