@@ -19,8 +19,6 @@ Keys: Esc blanks and leaves fullscreen; B blanks.
 
 from __future__ import annotations
 
-from typing import Callable
-
 import numpy as np
 from PySide6.QtCore import QObject, QPoint, Qt, Signal
 from PySide6.QtGui import QGuiApplication, QImage, QKeyEvent, QPainter, QScreen
@@ -111,7 +109,7 @@ class ProjectorWindow(QObject):
         self._screen_key = ""
         self.lost = False
         self._frame: np.ndarray | None = None
-        self.on_key: Callable[[str], None] | None = None
+        self._disposed = False
         app = QGuiApplication.instance()
         app.screenRemoved.connect(self._on_screen_removed)
         app.screenAdded.connect(self._on_screen_added)
@@ -229,11 +227,11 @@ class ProjectorWindow(QObject):
 
     def dispose(self) -> None:
         """Close the window and let it go (disconnects the screen signals)."""
+        if self._disposed:
+            return
+        self._disposed = True
         app = QGuiApplication.instance()
-        try:
-            app.screenRemoved.disconnect(self._on_screen_removed)
-            app.screenAdded.disconnect(self._on_screen_added)
-        except (RuntimeError, TypeError):
-            pass
+        app.screenRemoved.disconnect(self._on_screen_removed)
+        app.screenAdded.disconnect(self._on_screen_added)
         self.widget.close()
         self.widget.deleteLater()

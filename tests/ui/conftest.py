@@ -1,6 +1,8 @@
 """Widget tests: offscreen (tests/conftest.py sets QT_QPA_PLATFORM), small virtual rigs,
 and a check that no test leaves top-level widgets behind."""
 
+import gc
+
 import pytest
 
 
@@ -13,13 +15,21 @@ def no_leaked_widgets(qapp):
         for _ in range(3):
             QApplication.processEvents()
             QCoreApplication.sendPostedEvents(None, QEvent.Type.DeferredDelete)
+            gc.collect()  # pyqtgraph's parentless context menus go with their Python owners
 
     flush()
     before = {id(w) for w in QApplication.topLevelWidgets()}
     yield
     flush()
     leaked = [w for w in QApplication.topLevelWidgets() if id(w) not in before]
-    names = [f"{type(w).__name__}({w.windowTitle()!r})" for w in leaked]
+    def describe(w):
+        chain, p = [], w.parent()
+        while p is not None:
+            chain.append(type(p).__name__)
+            p = p.parent()
+        return f"{type(w).__name__}({w.windowTitle()!r}, parents={chain}, visible={w.isVisible()})"
+
+    names = [describe(w) for w in leaked]
     for w in leaked:
         w.close()
         w.deleteLater()

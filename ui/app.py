@@ -1,0 +1,85 @@
+"""Starting the operator GUI from the launcher's options."""
+
+from __future__ import annotations
+
+import sys
+
+from PySide6.QtCore import QSettings, QTimer
+from PySide6.QtWidgets import QApplication
+
+from app.session import DeviceChoice, Session
+from calibration.calfile import CalibrationFileError, load_calibration
+from ui.devices import list_realsense
+from ui.main_window import MainWindow, device_from_settings
+
+
+def _fail(msg: str) -> int:
+    print(f"omnisurface: error: {msg}", file=sys.stderr)
+    return 2
+
+
+def resolve_screen(spec: str, screens) -> str:
+    """The name of the screen given by index or name; raises ValueError listing the screens."""
+    names = [s.name() for s in screens]
+    if spec.isdigit() and int(spec) < len(names):
+        return names[int(spec)]
+    if spec in names:
+        return spec
+    listing = ", ".join(f"{i}: {n}" for i, n in enumerate(names))
+    raise ValueError(f"--projector-screen {spec!r} is not a screen; screens are {listing}")
+
+
+def choose_device(rig: str | None, surface: str | None, settings: QSettings) -> tuple[DeviceChoice, str]:
+    """The device to start with and a note for the operator."""
+    surface = surface or str(settings.value("surface", "wavy"))
+    if rig is not None:
+        return DeviceChoice.parse(rig, surface=surface), ""
+    cameras, why = list_realsense()
+    last = device_from_settings(settings)
+    if cameras:
+        if last is not None and last.kind == "realsense" and last.serial in {c[0] for c in cameras}:
+            return last, ""
+        return DeviceChoice("realsense", surface=surface, serial=cameras[0][0]), ""
+    if last is not None and last.kind == "bag":
+        return last, ""
+    return DeviceChoice("sim", surface=surface), f"{why}: starting on the virtual rig"
+
+
+def build_window(opts, app: QApplication, settings: QSettings | None = None) -> MainWindow:
+    settings = settings or QSettings("Omnisurface", "omnisurface")
+    device, note = choose_device(opts.rig, opts.surface, settings)
+    session = Session(device=device)
+    if opts.projector_screen is not None:
+        session.set_projector_screen(resolve_screen(opts.projector_screen, app.screens()))
+    else:
+        last = str(settings.value("projector_screen", ""))
+        if last in [s.name() for s in app.screens()] and last != app.primaryScreen().name():
+            session.set_projector_screen(last)
+    win = MainWindow(session, settings=settings, sim_scale=opts.sim_scale)
+    win.restore_settings()
+    if opts.calib:
+        cal = load_calibration(opts.calib)  # CalibrationFileError names the file and field
+        session.set_calibration(cal, path=opts.calib, dirty=False)
+    if note:
+        win.statusBar().showMessage(note, 15000)
+        win.devices_page.camera_status.setText(note)
+    return win
+
+
+def run_gui(opts) -> int:
+    app = QApplication.instance() or QApplication(sys.argv[:1])
+    app.setApplicationName("omnisurface")
+    app.setOrganizationName("Omnisurface")
+    try:
+        win = build_window(opts, app)
+    except (ValueError, CalibrationFileError) as exc:
+        return _fail(str(exc))
+    win.show()
+    QTimer.singleShot(0, win.devices_page.connect_device)
+    if opts.live:
+        def go_live():
+            win.controller.open_projector()
+            win.statusBar().showMessage("--live: the projector window is open; the Live step is not yet available "
+                                        "in this build (it needs app.live)", 0)
+        QTimer.singleShot(0, go_live)
+    return app.exec()

@@ -1,0 +1,327 @@
+"""The main window: a sidebar of numbered steps (each with its status), the step
+pages, the calibration file menu, and settings that persist (QSettings)."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+from PySide6.QtCore import QByteArray, QSettings, Qt, Signal
+from PySide6.QtGui import QAction, QColor, QKeySequence
+from PySide6.QtWidgets import (QFileDialog, QHBoxLayout, QLabel, QListWidget, QListWidgetItem, QMainWindow,
+                               QMessageBox, QPushButton, QStackedWidget, QVBoxLayout, QWidget)
+
+from app.session import STEPS, DeviceChoice, Event, Session, StepStatus
+from calibration.calfile import CalibrationFileError, load_calibration, save_calibration
+from ui.controller import DeviceController
+from ui.devices_page import DevicesPage
+
+STATE_MARK = {"todo": "", "active": "...", "ok": "OK", "failed": "needs work", "unavailable": "not yet available"}
+STATE_COLOUR = {"todo": "#888888", "active": "#d0a020", "ok": "#30a040", "failed": "#d04030", "unavailable": "#888888"}
+
+#: what each later step needs from the core, and what it will do (shown until it lands)
+PENDING = {
+    "camera": (["calibration.camera"], "Camera calibration: live colour view with the detected board corners, "
+               "capture (button or automatic when the board is still and the pose is new), a coverage map, "
+               "per-view errors, Calibrate, or the RealSense factory intrinsics."),
+    "projector": (["calibration.procam", "calibration.graycode"],
+                  "Projector calibration: Gray code per board pose on the projector window (exposure locked), "
+                  "the decoded projector-coordinate map, the corners found, camera/projector/stereo RMS."),
+    "area": (["app.area"], "Projection area: project white, detect the footprint, fit the plane, pick the "
+             "correction rectangle, cross-check the corners in mm."),
+    "live": (["app.live", "app.warp"], "Live: refined depth, the pre-warped projector frame, content, "
+             "fps and latency, Verify with RMSE in mm."),
+}
+
+
+def module_available(name: str) -> bool:
+    try:
+        return importlib.util.find_spec(name) is not None
+    except (ImportError, ValueError):
+        return False
+
+
+class PendingPage(QWidget):
+    """A step whose core is not in this build yet: says what is missing, shows no fake results."""
+
+    def __init__(self, key: str, title: str, parent=None) -> None:
+        super().__init__(parent)
+        needs, what = PENDING[key]
+        self.missing = [m for m in needs if not module_available(m)]
+        v = QVBoxLayout(self)
+        head = QLabel(f"<h2>{title}</h2>")
+        v.addWidget(head)
+        if self.missing:
+            text = (f"<p><b>Not yet available in this build.</b> This step needs "
+                    f"{', '.join('<code>%s</code>' % m for m in self.missing)}, which is not there yet.</p>"
+                    f"<p>When it lands, this page will offer: {what}</p>")
+        else:
+            text = (f"<p><b>Not wired yet.</b> The core modules it needs are present "
+                    f"({', '.join(needs)}), but the GUI page for them is not built yet.</p><p>{what}</p>")
+        body = QLabel(text)
+        body.setWordWrap(True)
+        body.setTextFormat(Qt.TextFormat.RichText)
+        v.addWidget(body)
+        v.addStretch(1)
+
+
+class MainWindow(QMainWindow):
+    """The operator's window. ``settings`` defaults to the app's QSettings."""
+
+    closing = Signal()
+
+    def __init__(self, session: Session | None = None, controller: DeviceController | None = None,
+                 settings: QSettings | None = None, sim_scale: float = 1.0) -> None:
+        super().__init__()
+        self.session = session or Session()
+        self.settings = settings or QSettings("Omnisurface", "omnisurface")
+        self.controller = controller or DeviceController(self.session, sim_scale=sim_scale, parent=self)
+        self.setWindowTitle("Omnisurface")
+        self.resize(1280, 760)
+
+        self.sidebar = QListWidget()
+        self.sidebar.setFixedWidth(250)
+        self.stack = QStackedWidget()
+        self.devices_page = DevicesPage(self.session, self.controller)
+        self.devices_page.status_message.connect(lambda m: self.statusBar().showMessage(m, 10000))
+        self.pages = {"devices": self.devices_page}
+        for key, title in STEPS:
+            if key not in self.pages:
+                self.pages[key] = PendingPage(key, title)
+                if self.pages[key].missing:
+                    self.session.set_step(key, StepStatus("unavailable", "needs " + ", ".join(self.pages[key].missing)))
+            item = QListWidgetItem()
+            item.setData(Qt.ItemDataRole.UserRole, key)
+            self.sidebar.addItem(item)
+            self.stack.addWidget(self.pages[key])
+
+        self.warning = QLabel()
+        self.warning.setStyleSheet("background: #603010; color: white; padding: 4px;")
+        self.warning.setVisible(False)
+        self.next_button = QPushButton("Next step")
+        self.override_button = QPushButton("Continue anyway")
+        self.override_button.setToolTip("pass this step although its quality gate did not pass")
+        nav = QHBoxLayout()
+        nav.addWidget(self.warning, 1)
+        nav.addWidget(self.override_button)
+        nav.addWidget(self.next_button)
+        right = QWidget()
+        rv = QVBoxLayout(right)
+        rv.addWidget(self.stack, 1)
+        rv.addLayout(nav)
+        central = QWidget()
+        h = QHBoxLayout(central)
+        h.addWidget(self.sidebar)
+        h.addWidget(right, 1)
+        self.setCentralWidget(central)
+
+        self._build_menu()
+        self.sidebar.currentRowChanged.connect(self._row_chosen)
+        self.next_button.clicked.connect(self.next_step)
+        self.override_button.clicked.connect(self.override_current)
+        self._unsubscribe = self.session.subscribe(self._model_changed)
+        self.controller.projector_lost.connect(
+            lambda n: self.statusBar().showMessage(f"projector screen {n} disconnected: the projector window "
+                                                   f"closed (Devices: put it back when the screen returns)"))
+        self._shut_down = False
+        self._refresh_sidebar()
+        self._show_step(self.session.current_step)
+
+    # --- menu ---------------------------------------------------------------------------
+    def _build_menu(self) -> None:
+        m = self.menuBar().addMenu("&File")
+        self.open_action = QAction("&Open calibration ...", self, shortcut=QKeySequence.StandardKey.Open)
+        self.save_action = QAction("&Save calibration", self, shortcut=QKeySequence.StandardKey.Save)
+        self.save_as_action = QAction("Save calibration &as ...", self)
+        self.quit_action = QAction("&Quit", self, shortcut=QKeySequence.StandardKey.Quit)
+        self.open_action.triggered.connect(self.open_calibration)
+        self.save_action.triggered.connect(self.save_calibration)
+        self.save_as_action.triggered.connect(lambda: self.save_calibration(ask=True))
+        self.quit_action.triggered.connect(self.close)
+        for a in (self.open_action, self.save_action, self.save_as_action):
+            m.addAction(a)
+        m.addSeparator()
+        m.addAction(self.quit_action)
+        p = self.menuBar().addMenu("&Projector")
+        for label, fn in (("Open projector window", self.devices_page._open_projector),
+                          ("Test pattern", self.devices_page._test_pattern),
+                          ("Blank", self.controller.blank_projector)):
+            a = QAction(label, self)
+            a.triggered.connect(fn)
+            p.addAction(a)
+        self._update_actions()
+
+    def _update_actions(self) -> None:
+        has = self.session.calibration is not None
+        self.save_action.setEnabled(has)
+        self.save_as_action.setEnabled(has)
+
+    # --- dialogs (seams: tests replace these methods) ---------------------------------------
+    def ask_open_path(self) -> str:
+        path, _ = QFileDialog.getOpenFileName(self, "Open calibration", self.settings.value("calib_dir", ""),
+                                              "Calibration (*.json)")
+        return path
+
+    def ask_save_path(self) -> str:
+        path, _ = QFileDialog.getSaveFileName(self, "Save calibration", self.session.calibration_path or
+                                              "calibration.json", "Calibration (*.json)")
+        return path
+
+    def ask_unsaved(self) -> str:
+        """'save', 'discard' or 'cancel'."""
+        b = QMessageBox.question(self, "Unsaved calibration", "The calibration has changes that are not saved. "
+                                 "Save them?", QMessageBox.StandardButton.Save | QMessageBox.StandardButton.Discard
+                                 | QMessageBox.StandardButton.Cancel)
+        return {QMessageBox.StandardButton.Save: "save", QMessageBox.StandardButton.Discard: "discard"}.get(b, "cancel")
+
+    def show_error(self, title: str, text: str) -> None:
+        QMessageBox.warning(self, title, text)
+
+    # --- calibration files ----------------------------------------------------------------
+    def open_calibration(self, path: str | None = None) -> bool:
+        path = path or self.ask_open_path()
+        if not path:
+            return False
+        try:
+            cal = load_calibration(path)
+        except CalibrationFileError as exc:
+            self.show_error("Cannot open calibration", str(exc))
+            return False
+        self.session.set_calibration(cal, path=str(path), dirty=False)
+        self.settings.setValue("calibration_path", str(path))
+        self.statusBar().showMessage(f"calibration loaded from {path}", 10000)
+        return True
+
+    def save_calibration(self, ask: bool = False) -> bool:
+        cal = self.session.calibration
+        if cal is None:
+            return False
+        path = self.session.calibration_path
+        if ask or not path:
+            path = self.ask_save_path()
+            if not path:
+                return False
+        try:
+            save_calibration(cal, path)
+        except OSError as exc:
+            self.show_error("Cannot save calibration", f"{path}: {exc.strerror or exc}")
+            return False
+        self.session.mark_saved(str(path))
+        self.settings.setValue("calibration_path", str(path))
+        self.statusBar().showMessage(f"calibration saved to {path} (the previous file kept as .bak)", 10000)
+        return True
+
+    # --- steps ----------------------------------------------------------------------------
+    def _model_changed(self, ev: Event) -> None:
+        if ev.field == "steps":
+            self._refresh_sidebar()
+        elif ev.field == "current_step":
+            self._show_step(ev.value)
+        elif ev.field in ("calibration", "dirty", "calibration_path"):
+            self._update_actions()
+            self._update_title()
+
+    def _update_title(self) -> None:
+        name = Path(self.session.calibration_path).name if self.session.calibration_path else "no calibration file"
+        self.setWindowTitle(f"Omnisurface - {name}{' *' if self.session.dirty else ''}")
+
+    def _refresh_sidebar(self) -> None:
+        for i, (key, title) in enumerate(STEPS):
+            st = self.session.steps[key]
+            item = self.sidebar.item(i)
+            mark = "overridden" if st.overridden and st.state != "ok" else STATE_MARK[st.state]
+            item.setText(f"{i + 1}  {title}" + (f"\n    {mark}" if mark else ""))
+            item.setToolTip(st.message)
+            item.setForeground(QColor(STATE_COLOUR["failed" if st.overridden and st.state != "ok" else st.state]))
+        self._update_nav()
+
+    def _update_nav(self) -> None:
+        key = self.session.current_step
+        st = self.session.steps[key]
+        keys = [k for k, _ in STEPS]
+        last = keys.index(key) == len(keys) - 1
+        self.next_button.setEnabled(st.passable and not last)
+        self.override_button.setVisible(not st.passable and st.state in ("failed", "active") and not last)
+        overridden = [t for k, t in STEPS if self.session.steps[k].overridden and self.session.steps[k].state != "ok"]
+        self.warning.setVisible(bool(overridden))
+        self.warning.setText("Quality gate overridden: " + ", ".join(overridden) + " (results may be inaccurate)")
+
+    def _row_chosen(self, row: int) -> None:
+        if row < 0:
+            return
+        key = STEPS[row][0]
+        if key != self.session.current_step:
+            if self.session.can_enter(key):
+                self.session.set_current_step(key)
+            else:
+                self.statusBar().showMessage("finish (or override) the steps before this one first", 8000)
+                self._show_step(self.session.current_step)
+
+    def _show_step(self, key: str) -> None:
+        keys = [k for k, _ in STEPS]
+        i = keys.index(key)
+        self.stack.setCurrentIndex(i)
+        if self.sidebar.currentRow() != i:
+            self.sidebar.blockSignals(True)
+            self.sidebar.setCurrentRow(i)
+            self.sidebar.blockSignals(False)
+        self._update_nav()
+
+    def next_step(self) -> None:
+        keys = [k for k, _ in STEPS]
+        i = keys.index(self.session.current_step)
+        if i + 1 < len(keys) and self.session.steps[keys[i]].passable:
+            self.session.set_current_step(keys[i + 1])
+
+    def override_current(self) -> None:
+        self.session.override_step(self.session.current_step)
+
+    # --- settings and closing ------------------------------------------------------------------
+    def restore_settings(self) -> None:
+        s = self.settings
+        geo = s.value("window/geometry")
+        if isinstance(geo, QByteArray):
+            self.restoreGeometry(geo)
+        state = s.value("window/state")
+        if isinstance(state, QByteArray):
+            self.restoreState(state)
+
+    def save_settings(self) -> None:
+        s = self.settings
+        s.setValue("window/geometry", self.saveGeometry())
+        s.setValue("window/state", self.saveState())
+        s.setValue("device", self.session.device.spec())
+        s.setValue("surface", self.session.device.surface)
+        s.setValue("projector_screen", self.session.projector_screen)
+        if self.session.calibration_path:
+            s.setValue("calibration_path", self.session.calibration_path)
+        s.sync()
+
+    def showEvent(self, event) -> None:
+        super().showEvent(event)
+        self.devices_page.app_screen_known()
+
+    def closeEvent(self, event) -> None:
+        if self.session.dirty:
+            answer = self.ask_unsaved()
+            if answer == "cancel" or (answer == "save" and not self.save_calibration()):
+                event.ignore()
+                return
+        if not self._shut_down:
+            self._shut_down = True
+            self.save_settings()
+            self.devices_page.stop()
+            self.controller.shutdown()
+            self._unsubscribe()
+            self.closing.emit()
+        event.accept()
+
+
+def device_from_settings(settings: QSettings) -> DeviceChoice | None:
+    spec = settings.value("device", "")
+    if not spec:
+        return None
+    try:
+        return DeviceChoice.parse(str(spec), surface=str(settings.value("surface", "wavy")))
+    except ValueError:
+        return None
