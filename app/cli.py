@@ -45,6 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     from app import cli_devices
     cli_devices.register(sub)
+    from app import cli_surface
+    cli_surface.register(sub)
     return parser
 
 
@@ -132,6 +134,9 @@ def main(argv: list[str] | None = None) -> int:
         return cmd_sim_render(args)
     if args.command == "sim" and args.sim_command == "bench":
         return cmd_sim_bench(args)
+    if args.command in ("evaluate", "bench", "demo"):
+        from app import cli_surface
+        return cli_surface.dispatch(args)
     if args.command in ("devices", "record"):
         from app import cli_devices
         return cli_devices.dispatch(args)
