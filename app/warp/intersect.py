@@ -3,20 +3,25 @@
 A ray ``P(Z) = o + (Z - o_z) / d_z * d`` is parametrised by its depth-frame Z. For a
 surface given as a depth map ``D(u, v)`` (Z along the depth camera's axis at pixel
 centres, bilinear in between), the first hit is the smallest Z with
-``f(Z) = D(pi(P(Z))) - Z = 0`` where ``pi`` projects into the depth image.
+``f(Z) = D(pi(P(Z))) - Z = 0`` where ``pi`` projects into the depth image. For a
+distortion-free depth camera the ray's image is a line, affine in ``w = 1 / Z``
+(``x / Z = a_x w + b_x``), so a sample costs two multiply-adds and one bilinear
+lookup.
 
 Method (vectorised over all rays at once):
 
-1. march ``n_march`` samples of Z over the surface's depth range (from just in front
-   of the nearest surface point to just behind the farthest) and take the first
-   sample where the ray is behind the surface (``f < 0``) after being in front of it
-   (``f > 0``): the first crossing, so a ray that grazes past a box edge and would
-   also cross the table behind it takes the box (occlusion handled);
-2. refine the bracket with Illinois (modified regula falsi) iterations, a
-   secant method that keeps the root bracketed, to ``tol_mm``.
+1. march ``n_march`` samples, uniform in ``1 / Z`` (so uniform in depth pixels along
+   the ray's image), over the surface's depth range (from just in front of the
+   nearest surface point to just behind the farthest), and take the first sample
+   where the ray is behind the surface (``f < 0``) after being in front of it
+   (``f > 0``): the first crossing, so a ray that passes a box edge and would also
+   cross the table behind it takes the box (occlusion handled);
+2. refine the bracket with Illinois (modified regula falsi) iterations, a secant
+   method that keeps the root bracketed, to ``tol_mm``.
 
 Rays whose samples leave the depth view, or that never cross the surface, miss
-(NaN). A sample is valid only where all four bilinear neighbours are valid.
+(NaN). Where the depth map has invalid pixels (0), a sample is valid only where all
+four bilinear neighbours are valid.
 """
 
 from __future__ import annotations
@@ -44,6 +49,7 @@ class DepthMapSurface:
         self.dist = None if dist is None or not np.any(np.asarray(dist) != 0) else np.asarray(dist, np.float64)
         valid = (d > 0).astype(np.float32)
         self.valid = valid
+        self.has_holes = bool((valid < 1).any())
         if valid.any():
             vals = d[d > 0]
             self.z_min = float(vals.min())
@@ -64,22 +70,33 @@ class DepthMapSurface:
         K = self.K
         return K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 1] * y + K[1, 2]
 
-    def sample(self, P: np.ndarray) -> np.ndarray:
-        """Surface Z under points ``P`` (..., 3) (depth frame): NaN where not valid."""
-        u, v = self._pixels(P)
-        shape = u.shape
-        n = u.size
+    def sample_px(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Surface Z at depth pixels (u, v) (any shape, bilinear); NaN outside the image
+        or where not valid."""
+        shape = np.shape(u)
+        n = int(np.size(u))
+        h, w = self.depth.shape
         cols = 4096 if n > 4096 else max(n, 1)
         rows = -(-n // cols)
         uu = np.full(rows * cols, -10.0, np.float32)
         vv = np.full(rows * cols, -10.0, np.float32)
-        uu[:n] = np.nan_to_num(u.ravel(), nan=-10.0, posinf=-10.0, neginf=-10.0)
-        vv[:n] = np.nan_to_num(v.ravel(), nan=-10.0, posinf=-10.0, neginf=-10.0)
+        uu[:n] = np.ravel(u)
+        vv[:n] = np.ravel(v)
+        with np.errstate(invalid="ignore"):
+            inside = (uu >= 0) & (uu <= w - 1) & (vv >= 0) & (vv <= h - 1)
         uu, vv = uu.reshape(rows, cols), vv.reshape(rows, cols)
-        z = cv2.remap(self.depth, uu, vv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        ok = cv2.remap(self.valid, uu, vv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        z = np.where(ok > 0.9999, z, np.nan).reshape(-1)[:n]
+        z = cv2.remap(self.depth, uu, vv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(-1)
+        if self.has_holes:
+            ok = cv2.remap(self.valid, uu, vv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(-1)
+            inside &= ok > 0.9999
+        z = np.where(inside, z, np.nan)[:n]
         return z.reshape(shape)
+
+    def sample(self, P: np.ndarray) -> np.ndarray:
+        """Surface Z under points ``P`` (..., 3) (depth frame): NaN where not valid."""
+        u, v = self._pixels(P)
+        return self.sample_px(np.nan_to_num(u, nan=-10.0, posinf=-10.0, neginf=-10.0),
+                              np.nan_to_num(v, nan=-10.0, posinf=-10.0, neginf=-10.0))
 
 
 def intersect_rays(surface: DepthMapSurface, o: np.ndarray, d: np.ndarray, n_march: int = 40,
@@ -101,47 +118,59 @@ def intersect_rays(surface: DepthMapSurface, o: np.ndarray, d: np.ndarray, n_mar
         return out
     fwd = d[:, 2] > 1e-9
     dz = np.where(fwd, d[:, 2], 1.0)
-
-    def point(Z):  # Z: (N,) or (N, k)
-        t = (Z - o[2]) / (dz if Z.ndim == 1 else dz[:, None])
-        if Z.ndim == 1:
-            return o + t[:, None] * d
-        return o[None, None, :] + t[..., None] * d[:, None, :]
-
+    bx, by = d[:, 0] / dz, d[:, 1] / dz
+    ax, ay = o[0] - o[2] * bx, o[1] - o[2] * by            # x / Z = ax / Z + bx along the ray
     z_lo = max(surface.z_min - margin_mm, o[2] + 1.0)
     z_hi = surface.z_max + margin_mm
-    Zs = np.linspace(z_lo, z_hi, n_march)[None, :].repeat(n, axis=0)
-    f = surface.sample(point(Zs)) - Zs                       # (N, k); NaN = no surface there
+
+    if surface.dist is None:
+        K = surface.K
+        fx, s_, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+        Au = (fx * ax + s_ * ay).astype(np.float32)
+        Bu = (fx * bx + s_ * by + cx).astype(np.float32)
+        Av = (fy * ay).astype(np.float32)
+        Bv = (fy * by + cy).astype(np.float32)
+
+        def surf_z(sel, Z):
+            w = (1.0 / Z).astype(np.float32)
+            if Z.ndim == 2:
+                return surface.sample_px(Au[sel, None] * w + Bu[sel, None], Av[sel, None] * w + Bv[sel, None])
+            return surface.sample_px(Au[sel] * w + Bu[sel], Av[sel] * w + Bv[sel])
+    else:
+        def surf_z(sel, Z):
+            t = (Z - o[2]) / (dz[sel, None] if Z.ndim == 2 else dz[sel])
+            dd = d[sel]
+            P = o + (t[..., None] * (dd[:, None, :] if Z.ndim == 2 else dd))
+            return surface.sample(P)
+
+    all_rays = np.arange(n)
+    # uniform in 1/Z, near to far
+    Zs = (1.0 / np.linspace(1.0 / z_lo, 1.0 / z_hi, n_march)).astype(np.float32)
+    f = surf_z(all_rays, np.broadcast_to(Zs, (n, n_march))) - Zs[None, :]
     front = f > 0
     behind = f <= 0
-    # first sample behind the surface whose predecessor is in front of it
     cross = behind[:, 1:] & front[:, :-1]
     has = cross.any(axis=1) & fwd
     k = np.argmax(cross, axis=1)
     idx = np.nonzero(has)[0]
     if idx.size == 0:
         return out
-    a = Zs[idx, k[idx]]
-    b = Zs[idx, k[idx] + 1]
-    fa = f[idx, k[idx]]
-    fb = f[idx, k[idx] + 1]
-    dd = d[idx]
-    dzi = dz[idx]
+    a = Zs[k[idx]].astype(np.float64)
+    b = Zs[k[idx] + 1].astype(np.float64)
+    fa = f[idx, k[idx]].astype(np.float64)
+    fb = f[idx, k[idx] + 1].astype(np.float64)
     side = np.zeros(idx.size, np.int8)
-    c = b.copy()
     for _ in range(n_refine):
-        denom = fa - fb
-        c = np.where(np.abs(denom) > 1e-12, (a * fb - b * fa) / np.where(np.abs(denom) > 1e-12, -denom, 1.0),
-                     0.5 * (a + b))
-        c = np.clip(c, np.minimum(a, b), np.maximum(a, b))
-        Pc = o + ((c - o[2]) / dzi)[:, None] * dd
-        fc = surface.sample(Pc) - c
+        denom = fb - fa
+        safe = np.abs(denom) > 1e-12
+        c = np.where(safe, (a * fb - b * fa) / np.where(safe, denom, 1.0), 0.5 * (a + b))
+        c = np.clip(c, a, b)
+        fc = surf_z(idx, c) - c
         bad = ~np.isfinite(fc)
-        # a sample that falls off the valid surface inside the bracket: bisect instead
         if bad.any():
+            # a sample that falls off the valid surface inside the bracket: bisect there
             c[bad] = 0.5 * (a[bad] + b[bad])
-            Pc[bad] = o + ((c[bad] - o[2]) / dzi[bad])[:, None] * dd[bad]
-            fc[bad] = surface.sample(Pc[bad]) - c[bad]
+            fc[bad] = surf_z(idx[bad], c[bad]) - c[bad]
             fc = np.where(np.isfinite(fc), fc, -1e-9)
         in_front = fc > 0
         # Illinois: halve the retained end's value when the same end is kept twice
@@ -151,11 +180,10 @@ def intersect_rays(surface: DepthMapSurface, o: np.ndarray, d: np.ndarray, n_mar
         fb_new = np.where(in_front, np.where(side == 1, fb * 0.5, fb), fc)
         side = np.where(in_front, 1, -1).astype(np.int8)
         a, fa, b, fb = a_new, fa_new, b_new, fb_new
-        if np.all(np.abs(b - a) < tol_mm):
+        if np.all(b - a < tol_mm):
             break
-    denom = fa - fb
-    z_hit = np.where(np.abs(denom) > 1e-12, (a * fb - b * fa) / np.where(np.abs(denom) > 1e-12, fb - fa, 1.0),
-                     0.5 * (a + b))
-    z_hit = np.clip(z_hit, np.minimum(a, b), np.maximum(a, b))
-    out[idx] = o + ((z_hit - o[2]) / dzi)[:, None] * dd
+    denom = fb - fa
+    safe = np.abs(denom) > 1e-12
+    z_hit = np.clip(np.where(safe, (a * fb - b * fa) / np.where(safe, denom, 1.0), 0.5 * (a + b)), a, b)
+    out[idx] = o + ((z_hit - o[2]) / dz[idx])[:, None] * d[idx]
     return out

@@ -24,6 +24,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import time
+
 import cv2
 import numpy as np
 
@@ -122,8 +124,11 @@ class _MapBase:
         self.coarse_plane = None    # (ny, nx, 3) surface points in the plane frame (NaN on a miss)
         self.map1 = self.map2 = None
         self._full = None
+        #: time of the last update's stages (ms): ``intersect_ms`` (surface -> coarse map), ``upsample_ms``
+        self.timings: dict[str, float] = {}
 
     def _finish(self, content_px: np.ndarray) -> None:
+        t0 = time.perf_counter()
         ny, nx = len(self.vs), len(self.us)
         c = np.where(np.isfinite(content_px), content_px, OUTSIDE).astype(np.float32).reshape(ny, nx, 2)
         self.coarse = c
@@ -133,6 +138,7 @@ class _MapBase:
         else:
             self._full = cv2.remap(c, self._up_x, self._up_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         self.map1, self.map2 = cv2.convertMaps(self._full, None, cv2.CV_16SC2)
+        self.timings["upsample_ms"] = 1000.0 * (time.perf_counter() - t0)
 
     def apply(self, content: np.ndarray, dst: np.ndarray | None = None) -> np.ndarray:
         """The projector image: ``content`` (the grid's size) resampled through the map."""
@@ -173,12 +179,15 @@ class GeometricWarper(_MapBase):
 
     def update(self, surface_mm: np.ndarray) -> None:
         """Recompute the map for a refined depth frame (h, w) float32 mm."""
+        t0 = time.perf_counter()
         surf = DepthMapSurface(surface_mm, self.cal.depth.K, self.cal.depth.dist)
         P = intersect_rays(surf, self.ray_o, self.ray_d)
         Pp = transform(self.T_plane_depth, P)
         self.coarse_plane = Pp.reshape(len(self.vs), len(self.us), 3)
         xy = self.view.to_plane(Pp)
-        self._finish(self.grid.plane_to_px(xy))
+        px = self.grid.plane_to_px(xy)
+        self.timings["intersect_ms"] = 1000.0 * (time.perf_counter() - t0)
+        self._finish(px)
 
 
 class PaperWarper(_MapBase):
@@ -246,6 +255,7 @@ class PaperWarper(_MapBase):
     def update(self, surface_mm: np.ndarray) -> None:
         from scipy.interpolate import LinearNDInterpolator
 
+        t0 = time.perf_counter()
         D = np.asarray(surface_mm, np.float64)[self._pix].reshape(-1)[self._inside]
         ok = D > 0
         if ok.sum() < 3:
@@ -258,7 +268,9 @@ class PaperWarper(_MapBase):
         good = np.isfinite(u) & np.isfinite(v)
         pts = np.stack([u[good], v[good]], axis=1)
         interp = LinearNDInterpolator(pts, self._content_px[ok][good], fill_value=np.nan)
-        self._finish(interp(self._query))
+        px = interp(self._query)
+        self.timings["intersect_ms"] = 1000.0 * (time.perf_counter() - t0)
+        self._finish(px)
 
 
 def make_warper(cal, area, grid: ContentGrid, method: str = "geometric", view=None, step: int = 8):

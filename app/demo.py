@@ -1,0 +1,135 @@
+"""``omnisurface demo --out DIR``: the app's main job, headless, on the virtual rig.
+
+1. calibrate the rig (``app.sim_calibrate.simulate_calibration``: board poses, Gray
+   code, solve; ``--truth-calibration`` or its absence falls back to the rig's exact
+   calibration, and the report says which was used);
+2. detect the projection area on ``wavy`` (or ``--surface``) and store it in the
+   calibration (``calibration.json``);
+3. run the live pipeline (threaded: reader + worker, stale frames dropped) for a few
+   seconds with a symbol scene;
+4. evaluate the accuracy (40 targets, Fig. 7);
+5. write pictures and ``report.json``.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+DEMO_FILES = ("calibration.json", "refined_depth.png", "prewarped.png", "camera_uncorrected.png",
+              "camera_corrected.png", "fig7.png", "report.json")
+
+
+def demo_scene(size_mm):
+    from app.content import Symbol, SymbolScene
+
+    W, H = size_mm
+    return SymbolScene([
+        Symbol("outline", (0.5 * W, 0.5 * H), (W - 10, H - 10), 0, (255, 255, 255)),
+        Symbol("arrow", (0.27 * W, 0.55 * H), 0.3 * W, 15, (0, 255, 0)),
+        Symbol("stop", (0.72 * W, 0.55 * H), 0.42 * H, 0, (0, 0, 255)),
+        Symbol("target", (0.5 * W, 0.52 * H), 0.16 * H, 0, (0, 255, 255)),
+        Symbol("text", (0.5 * W, 0.17 * H), 0.07 * H, 0, (255, 255, 255), "ROBOT MOVING"),
+    ])
+
+
+def run_demo(out: Path, surface: str = "wavy", seconds: float = 3.0, scale: float = 1.0,
+             truth_calibration: bool = False, progress=None) -> dict:
+    from app.evaluate import evaluate, fig7_plot
+    from app.io import atomic_write_json, atomic_write_png
+    from app.live import LivePipeline
+    from app.sim import RigConfig, VirtualRig, load_surface
+    from app.surface.area import detect_projection_area
+    from app.surface.refine import DepthRefiner
+    from app.viz import depth_false_colour
+    from calibration.calfile import save_calibration
+
+    say = progress or (lambda m: None)
+    t0 = time.perf_counter()
+    out = Path(out)
+    surf = load_surface(surface)
+    cfg = RigConfig(seed=0)
+    if scale != 1.0:
+        cfg = cfg.scaled(scale)
+    cal = None
+    cal_source = "truth"
+    cal_note = "the rig's exact calibration (--truth-calibration)"
+    if not truth_calibration:
+        try:
+            from app.sim_calibrate import simulate_calibration
+        except ImportError:
+            cal_note = "the rig's exact calibration: app.sim_calibrate.simulate_calibration is not available"
+        else:
+            say("calibrating the virtual rig (board poses, Gray code, solve) ...")
+            res = simulate_calibration("plane", poses=12, seed=0, scale=scale)
+            cal = res[0] if isinstance(res, tuple) else res
+            cal_source = "simulate_calibration"
+            cal_note = "estimated by app.sim_calibrate.simulate_calibration (12 board poses on the plane)"
+    rig = VirtualRig(surf, cfg)
+    if cal is None:
+        cal = rig.truth.calibration()
+    say(f"detecting the projection area on {surf.name} ...")
+    refiner = DepthRefiner(mode="default")
+    area = detect_projection_area(rig.camera, rig.projector, cal, refiner=refiner)
+    save_calibration(cal, out / "calibration.json")
+    scene = demo_scene(area.size_mm)
+
+    # what an ordinary projector shows: the content stretched over the whole image
+    w, h = rig.projector.size
+    from app.warp import ContentGrid
+    grid = ContentGrid.for_area(area.size_mm, 5.0)
+    plain = cv2.resize(scene.render(grid), (w, h), interpolation=cv2.INTER_AREA)
+    rig.projector.show(plain)
+    uncorrected = rig.camera.read().color
+
+    say(f"running the live pipeline for {seconds:g} s ...")
+    live = LivePipeline(rig.camera, rig.projector, cal, scene, area=area, refiner=refiner)
+    live.start()
+    time.sleep(seconds)
+    live.stop()
+    if live.frames == 0:            # a very slow machine: at least one synchronous frame
+        live.step()
+    stats = live.stats()
+    corrected = rig.camera.read().color
+    depth_img = depth_false_colour(live.surface_mm)
+
+    say("evaluating the accuracy (40 targets) ...")
+    ev = evaluate(cal, surf, method="geometric", points=40, seed=0, config=cfg)
+    s = ev.summary
+    title = f"{s['surface']}: RMSE {s['rmse_mm']:.2f} mm, mean {s['mean_mm']:.2f} mm, max {s['max_mm']:.2f} mm"
+    atomic_write_png(out / "refined_depth.png", depth_img)
+    atomic_write_png(out / "prewarped.png", live.last_frame)
+    atomic_write_png(out / "camera_uncorrected.png", uncorrected)
+    atomic_write_png(out / "camera_corrected.png", corrected)
+    atomic_write_png(out / "fig7.png", fig7_plot(ev.targets_mm, ev.landed_mm, ev.size_mm, title=title))
+    report = {
+        "surface": surf.name,
+        "resolution_scale": scale,
+        "calibration": {"source": cal_source, "note": cal_note, "reports": cal.reports},
+        "projection_area": area.to_json(),
+        "live": stats,
+        "evaluation": s,
+        "elapsed_s": round(time.perf_counter() - t0, 1),
+        "files": list(DEMO_FILES),
+    }
+    atomic_write_json(out / "report.json", _jsonable(report))
+    return report
+
+
+def _jsonable(o):
+    if isinstance(o, dict):
+        return {str(k): _jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_jsonable(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return _jsonable(o.tolist())
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, float) and not np.isfinite(o):
+        return None
+    return o

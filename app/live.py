@@ -1,0 +1,239 @@
+"""The live pipeline: depth frame -> refined surface -> warp map -> pre-warped
+projector frame, every depth frame.
+
+:class:`LivePipeline` takes frames from a :class:`~app.devices.base.FrameSource`,
+refines the depth (:class:`app.surface.refine.DepthRefiner`), recomputes the warp
+for every new depth frame (so a hand or an object entering the area is followed by
+the next frame the refiner lets through; the refiner resets its temporal state
+where the scene changes), renders the current content (cached until it changes),
+and hands the frame to the :class:`~app.devices.base.ProjectorOutput`.
+
+Two ways to drive it:
+
+* :meth:`LivePipeline.step` reads one frame set and processes it (synchronous; tests
+  and headless runs);
+* :meth:`LivePipeline.start` / :meth:`stop`: a reader thread keeps only the newest
+  frame set (older unprocessed ones are dropped and counted, never queued) and a
+  worker thread processes the newest one whenever it is free.
+
+It exposes per-stage timings (median over the last frames), fps and the
+frame-to-projector latency (from the moment the frame set was read to the moment
+``show`` returned). On :class:`~app.devices.base.DeviceDisconnected` it holds the
+last good surface and either freezes the output (keeps the last image) or blanks it
+(``on_disconnect``); content changes are still rendered on the held surface.
+``freeze_surface`` stops updating the surface (the warp stays as it is) while content
+keeps updating.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+
+import numpy as np
+
+from app.devices.base import DeviceDisconnected
+from app.warp import ContentGrid, make_warper, pick_step
+
+STAGES = ("refine_ms", "intersect_ms", "upsample_ms", "render_ms", "remap_ms", "show_ms", "total_ms")
+
+
+class LivePipeline:
+    """See the module docstring.
+
+    Args:
+        source: frame source; projector: projector output.
+        cal: the calibration (with the projection area) ; area: the
+            :class:`~app.surface.area.ProjectionArea` (default: from ``cal``).
+        content: anything with ``render(grid) -> (h, w, 3) uint8`` (:mod:`app.content`).
+        refiner: a DepthRefiner (default: a new ``DepthRefiner("default")``).
+        method: ``geometric`` or ``paper``; view: viewing model (geometric only).
+        on_disconnect: ``"freeze"`` (keep the last image) or ``"blank"`` (show black).
+    """
+
+    def __init__(self, source, projector, cal, content, area=None, refiner=None, method: str = "geometric",
+                 view=None, px_per_mm: float = 5.0, step: int | None = None, on_disconnect: str = "freeze",
+                 freeze_surface: bool = False, window: int = 120) -> None:
+        from app.surface.area import ProjectionArea
+
+        if on_disconnect not in ("freeze", "blank"):
+            raise ValueError(f"on_disconnect must be 'freeze' or 'blank', got {on_disconnect!r}")
+        if refiner is None:
+            from app.surface.refine import DepthRefiner
+            refiner = DepthRefiner(mode="default")
+        self.source = source
+        self.projector = projector
+        self.cal = cal
+        self.area = area or ProjectionArea.from_calibration(cal)
+        self.grid = ContentGrid.for_area(self.area.size_mm, px_per_mm)
+        self.refiner = refiner
+        self.warper = make_warper(cal, self.area, self.grid, method=method, view=view,
+                                  step=step or pick_step(cal.projector.size, 24))
+        self.on_disconnect = on_disconnect
+        self.freeze_surface = bool(freeze_surface)
+        self._content = content
+        self._content_img = None
+        self._content_dirty = True
+        self._lock = threading.Lock()
+        self._times = {k: deque(maxlen=window) for k in STAGES}
+        self._latency = deque(maxlen=window)
+        self._shown_at = deque(maxlen=window)
+        self.frames = 0
+        self.dropped = 0
+        self.connected = True
+        self.last_error: str | None = None
+        self.surface_mm: np.ndarray | None = None
+        self.last_frame: np.ndarray | None = None
+        self._out = None
+        self._thread: threading.Thread | None = None
+        self._reader: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._newest = None
+        self._cv = threading.Condition()
+
+    # --- content ---------------------------------------------------------------------------
+    @property
+    def content(self):
+        return self._content
+
+    def set_content(self, content) -> None:
+        """Show ``content`` from the next frame on (re-shown at once on a held surface)."""
+        with self._lock:
+            self._content = content
+            self._content_dirty = True
+        if not self.connected and self.warper.map1 is not None:
+            self._render_and_show(time.perf_counter(), {})
+
+    def _content_image(self, t: dict) -> np.ndarray:
+        if self._content_dirty or self._content_img is None:
+            t0 = time.perf_counter()
+            with self._lock:
+                c = self._content
+                self._content_dirty = False
+            img = c.render(self.grid)
+            self._content_img = np.ascontiguousarray(img)
+            t["render_ms"] = 1000.0 * (time.perf_counter() - t0)
+        else:
+            t["render_ms"] = 0.0
+        return self._content_img
+
+    # --- one frame ---------------------------------------------------------------------------
+    def process(self, frames, t_arrival: float | None = None) -> np.ndarray:
+        """Refine, warp, render and show one frame set; returns the projector image."""
+        t_arrival = time.perf_counter() if t_arrival is None else t_arrival
+        t: dict[str, float] = {}
+        t0 = time.perf_counter()
+        if not self.freeze_surface or self.surface_mm is None:
+            self.surface_mm = self.refiner.refine(frames.depth_mm)
+            t["refine_ms"] = 1000.0 * (time.perf_counter() - t0)
+            self.warper.update(self.surface_mm)
+            t["intersect_ms"] = self.warper.timings.get("intersect_ms", 0.0)
+            t["upsample_ms"] = self.warper.timings.get("upsample_ms", 0.0)
+        else:
+            t["refine_ms"] = t["intersect_ms"] = t["upsample_ms"] = 0.0
+        self.connected = True
+        return self._render_and_show(t_arrival, t, t0)
+
+    def _render_and_show(self, t_arrival: float, t: dict, t0: float | None = None) -> np.ndarray:
+        t0 = time.perf_counter() if t0 is None else t0
+        content = self._content_image(t)
+        t1 = time.perf_counter()
+        self._out = self.warper.apply(content, dst=self._out)
+        t2 = time.perf_counter()
+        self.projector.show(self._out)
+        t3 = time.perf_counter()
+        t["remap_ms"] = 1000.0 * (t2 - t1)
+        t["show_ms"] = 1000.0 * (t3 - t2)
+        t["total_ms"] = 1000.0 * (t3 - t0)
+        for k, v in t.items():
+            self._times[k].append(v)
+        self._latency.append(1000.0 * (t3 - t_arrival))
+        self._shown_at.append(t3)
+        self.frames += 1
+        self.last_frame = self._out
+        return self._out
+
+    def _disconnected(self, exc: Exception) -> None:
+        first = self.connected
+        self.connected = False
+        self.last_error = str(exc) or type(exc).__name__
+        if first:
+            w, h = self.projector.size
+            if self.on_disconnect == "blank":
+                self.projector.show(np.zeros((h, w, 3), np.uint8))
+            # "freeze": the projector keeps showing the last image
+
+    def step(self, timeout_s: float = 1.0) -> bool:
+        """Read one frame set and process it. Returns False when the device is gone
+        (the output is frozen or blanked, the surface held) or no frame came in time."""
+        try:
+            fs = self.source.read(timeout_s)
+        except DeviceDisconnected as exc:
+            self._disconnected(exc)
+            return False
+        except TimeoutError as exc:
+            self.last_error = f"no frame within {timeout_s} s ({exc})"
+            return False
+        self.process(fs)
+        return True
+
+    # --- threaded -------------------------------------------------------------------------------
+    def start(self) -> None:
+        """Run on two threads (reader keeps the newest frame; worker processes it)."""
+        if self._thread is not None:
+            raise RuntimeError("the live pipeline is already running")
+        self._stop.clear()
+        self._reader = threading.Thread(target=self._read_loop, name="live-reader", daemon=True)
+        self._thread = threading.Thread(target=self._work_loop, name="live-worker", daemon=True)
+        self._reader.start()
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self._stop.set()
+        with self._cv:
+            self._cv.notify_all()
+        for th in (self._reader, self._thread):
+            if th is not None:
+                th.join(timeout_s)
+        self._reader = self._thread = None
+
+    def _read_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                fs = self.source.read(0.5)
+            except TimeoutError:
+                continue
+            except DeviceDisconnected as exc:
+                self._disconnected(exc)
+                with self._cv:
+                    self._cv.notify_all()
+                return
+            with self._cv:
+                if self._newest is not None:
+                    self.dropped += 1          # never processed: stale, dropped
+                self._newest = (fs, time.perf_counter())
+                self._cv.notify()
+
+    def _work_loop(self) -> None:
+        while not self._stop.is_set():
+            with self._cv:
+                while self._newest is None and not self._stop.is_set() and self.connected:
+                    self._cv.wait(0.5)
+                item, self._newest = self._newest, None
+            if item is None:
+                if not self.connected:
+                    return
+                continue
+            self.process(*item)
+
+    # --- figures ------------------------------------------------------------------------------
+    def stats(self) -> dict:
+        """Median per-stage times (ms) over the last frames, fps, latency, counters."""
+        med = {k: float(np.median(v)) if len(v) else None for k, v in self._times.items()}
+        shown = list(self._shown_at)
+        fps = (len(shown) - 1) / (shown[-1] - shown[0]) if len(shown) > 1 and shown[-1] > shown[0] else None
+        return {"stages_ms": med, "fps": fps,
+                "latency_ms": float(np.median(self._latency)) if self._latency else None,
+                "frames": self.frames, "dropped": self.dropped, "connected": self.connected,
+                "last_error": self.last_error, "method": self.warper.method}
