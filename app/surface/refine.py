@@ -113,9 +113,10 @@ class DepthRefiner:
             raise ValueError(f"depth frame must be a 2-D (h, w) array of at least 2x2, got shape {z.shape}")
         if not (np.issubdtype(z.dtype, np.floating) or np.issubdtype(z.dtype, np.integer)):
             raise ValueError(f"depth frame must be numeric (mm), got dtype {z.dtype}")
-        z = z.astype(np.float32, copy=True)
-        valid = np.isfinite(z) & (z > 0)
-        z[~valid] = 0.0
+        if z.dtype != np.float32:
+            z = z.astype(np.float32)
+        valid = z > 0                         # NaN compares False: invalid too
+        z = np.where(valid, z, np.float32(0))
         if not valid.any():
             return np.zeros(z.shape, np.float32)
         if self.mode == "paper":
@@ -139,20 +140,25 @@ class DepthRefiner:
         p = self.params
         f = int(p["decimate"])
         h, w = z.shape
-        v = valid.astype(np.float32)
         if f > 1:
-            zv = _decimate(np.dstack([z, v]), f)   # block means of z * valid and of valid
-            zs, frac = zv[..., 0], zv[..., 1]
+            # block means of z * valid (z is 0 where invalid) and of valid; the mask
+            # as bytes of value f*f, whose block mean is the exact count of valid pixels
+            zs = _decimate(z, f)
+            if f * f <= 255:
+                cnt = _decimate(np.multiply(valid, f * f, dtype=np.uint8), f)
+                frac = cnt.astype(np.float32) * np.float32(1 / (f * f))
+            else:
+                frac = _decimate(valid.astype(np.float32), f)
             m = np.divide(zs, frac, out=np.zeros_like(zs), where=frac > 1e-6)
         else:
-            m, frac = z, v
+            m, frac = z, valid.astype(np.float32)
         mv = frac > 1e-6
         mean, count = self._temporal(m, mv)
         conf = (count * np.maximum(frac, np.float32(0.25) * (count > 0))).astype(np.float32)
         sig = max(p["sigma_px"] / f, 0.5)
         out = self._normalized_smooth(mean, conf, sig, max(p["guide_sigma_px"] / f, 0.5))
         if f > 1:
-            out = _upsample_edges(out, f, z, valid, np.float32(p["change_mm"]), np.float32(p["change_rel"]),
+            out = _upsample_edges(out, f, z, np.float32(p["change_mm"]), np.float32(p["change_rel"]),
                                   np.float32(p["step_mm"]))
         return out
 
@@ -186,9 +192,8 @@ class DepthRefiner:
         the two (``"mid"``, the default: the best of the three on the rig's
         surfaces together, see docs/depth-refinement.md)."""
         mode = self.params["hole_fill"]
-        nd = iir_gaussian(np.stack([z * conf, conf]), guide_sigma)
-        smooth = np.divide(nd[0], nd[1], out=np.zeros_like(nd[0]), where=nd[1] > 1e-6)
-        smooth[nd[1] <= 1e-6] = np.median(z[have])
+        smooth = _nc_fill(z, conf, guide_sigma)
+        smooth[smooth <= 0] = np.median(z[have])
         if mode == "smooth":
             return np.where(have, z, smooth).astype(np.float32)
         far = _far_fill(z, have)
@@ -244,26 +249,48 @@ def _upsample(img: np.ndarray, f: int, shape: tuple[int, int]) -> np.ndarray:
     return np.ascontiguousarray(out[:h, :w], dtype=np.float32)
 
 
-def _upsample_edges(coarse: np.ndarray, f: int, z: np.ndarray, valid: np.ndarray, thr_mm, thr_rel,
-                    step_mm) -> np.ndarray:
-    """Bilinear upsampling, except at depth steps: a valid input pixel whose bilinear
-    value is more than ``thr_mm + thr_rel * z`` from its own measurement, next to
-    coarse pixels whose depths span more than ``step_mm`` (a step, not noise), takes
-    the coarse value (of the 3x3 coarse pixels around it) nearest that measurement,
-    so a step stays a step instead of a ramp f pixels wide."""
+def _nc_fill(z: np.ndarray, conf: np.ndarray, sigma: float) -> np.ndarray:
+    """Recursive-Gaussian normalized convolution of z with confidence conf (0 where
+    it does not reach). A rough fill for the guide: computed on a grid half as fine
+    (sigma halved) when the grid is large enough, then upsampled."""
+    h, w = z.shape
+    if min(h, w) >= 48 and sigma >= 2.0:
+        zc = _decimate(z * conf, 2)
+        cc = _decimate(conf, 2)
+        nd = iir_gaussian(np.stack([zc, cc]), sigma / 2)
+        small = np.divide(nd[0], nd[1], out=np.zeros_like(nd[0]), where=nd[1] > 1e-6)
+        return _upsample(small, 2, (h, w))
+    nd = iir_gaussian(np.stack([z * conf, conf]), sigma)
+    return np.divide(nd[0], nd[1], out=np.zeros_like(nd[0]), where=nd[1] > 1e-6).astype(np.float32)
+
+
+def _upsample_edges(coarse: np.ndarray, f: int, z: np.ndarray, thr_mm, thr_rel, step_mm) -> np.ndarray:
+    """Bilinear upsampling, except at depth steps: a valid input pixel (z > 0) whose
+    bilinear value is more than ``thr_mm + thr_rel * z`` from its own measurement,
+    in a coarse pixel whose 3x3 neighbourhood spans more than ``step_mm`` (a step,
+    not noise), takes the coarse value (of those 3x3) nearest that measurement, so a
+    step stays a step instead of a ramp f pixels wide. Only the input pixels of the
+    coarse pixels next to a step are looked at."""
     h, w = z.shape
     out = _upsample(coarse, f, (h, w))
     kernel = np.ones((3, 3), np.uint8)
     span = cv2.dilate(coarse, kernel) - cv2.erode(coarse, kernel)
-    bad = valid & (np.abs(out - z) > thr_mm + thr_rel * z)
-    ys, xs = np.nonzero(bad)
+    by, bx = np.nonzero(span > step_mm)
+    if by.size == 0:
+        return out
+    oy, ox = np.divmod(np.arange(f * f), f)
+    ys = (by[:, None] * f + oy[None]).ravel()
+    xs = (bx[:, None] * f + ox[None]).ravel()
+    inside = (ys < h) & (xs < w)
+    ys, xs = ys[inside], xs[inside]
+    zr = z[ys, xs]
+    cur = out[ys, xs]
+    bad = (zr > 0) & (np.abs(cur - zr) > thr_mm + thr_rel * zr)
+    ys, xs, zr = ys[bad], xs[bad], zr[bad]
     if ys.size == 0:
         return out
     ch, cw = coarse.shape
-    cy, cx = np.minimum(ys // f, ch - 1), np.minimum(xs // f, cw - 1)
-    keep = span[cy, cx] > step_mm
-    ys, xs, cy, cx = ys[keep], xs[keep], cy[keep], cx[keep]
-    zr = z[ys, xs]
+    cy, cx = ys // f, xs // f
     best = out[ys, xs]
     err = np.abs(best - zr)
     for dy in (-1, 0, 1):
