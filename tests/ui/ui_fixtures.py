@@ -1,5 +1,5 @@
-"""Widget tests: offscreen (tests/conftest.py sets QT_QPA_PLATFORM), small virtual rigs,
-and a check that no test leaves top-level widgets behind."""
+"""Fixtures for the widget tests (imported by each test module: a conftest.py here would
+shadow tests/conftest.py): no leaked top-level widgets, a private QSettings file."""
 
 import gc
 
