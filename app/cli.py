@@ -47,6 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     cli_devices.register(sub)
     from app import cli_surface
     cli_surface.register(sub)
+    from app import cli_refine
+    cli_refine.register(sub)
     return parser
 
 
@@ -140,6 +142,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.command in ("devices", "record"):
         from app import cli_devices
         return cli_devices.dispatch(args)
+    if args.command == "bench-refine":
+        from app import cli_refine
+        return cli_refine.dispatch(args)
     parser.print_help()
     return 0
 
