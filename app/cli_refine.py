@@ -195,7 +195,7 @@ def print_table(rig: dict, cg: dict | None, file=sys.stdout) -> None:
             print(f"{fr:10s} {'(raw input)':18s} {_fmt(r['input']['opaque']['rmse_valid_mm']):>7s}", file=file)
 
 
-def add_parser(sub) -> None:
+def register(sub) -> None:
     p = sub.add_parser("bench-refine", help="depth refinement: error vs ground truth and time, side by side")
     p.add_argument("--surfaces", default=",".join(SURFACES), help="comma-separated rig surfaces")
     p.add_argument("--frames", type=int, default=10, help="frames per sequence (temporal filters settle)")
@@ -209,7 +209,7 @@ def add_parser(sub) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
-def cmd_bench_refine(args) -> int:
+def dispatch(args) -> int:
     surfaces = [s.strip() for s in args.surfaces.split(",") if s.strip()]
     bad = [s for s in surfaces if s not in SURFACES]
     if bad:
