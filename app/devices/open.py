@@ -52,10 +52,13 @@ class OpenedRig:
 
 
 def open_rig(spec: str | RigSpec, *, surface: str = "wavy", scale: float = 1.0, seed: int = 0, streams=None,
-             real_time: bool = True, loop: bool = False, fallback: bool = True, sim_config=None) -> OpenedRig:
+             real_time: bool = True, loop: bool = False, fallback: bool = True, sim_config=None,
+             resilient: bool = False) -> OpenedRig:
     """Open the rig ``spec`` names. ``realsense`` without a serial falls back to the
     virtual rig when no camera is connected or pyrealsense2 cannot load (if
-    ``fallback``), and says so in ``message``. Raises ``ValueError`` (bad spec,
+    ``fallback``), and says so in ``message``. With ``resilient``, a camera is wrapped
+    in a :class:`~app.devices.resilient.ResilientSource` that reconnects it when
+    librealsense reports the same serial again. Raises ``ValueError`` (bad spec,
     unreadable recording), ``FileNotFoundError`` or the RealSense errors otherwise."""
     spec = RigSpec.parse(spec) if isinstance(spec, str) else spec
     if spec.kind == "sim":
@@ -85,8 +88,29 @@ def open_rig(spec: str | RigSpec, *, surface: str = "wavy", scale: float = 1.0, 
         if not fallback or spec.serial is not None:
             raise
         return _open_sim(surface, scale, seed, sim_config, f"{exc}; using the virtual rig instead", fell_back=True)
-    return OpenedRig(src, None, "realsense", f"{src.identity.name} {src.identity.serial} "
-                     f"(firmware {src.identity.firmware}, USB {getattr(src, 'usb_type', '?')})")
+    msg = (f"{src.identity.name} {src.identity.serial} (firmware {src.identity.firmware}, "
+           f"USB {getattr(src, 'usb_type', '?')})")
+    if resilient:
+        src = resilient_camera(src, streams)
+    return OpenedRig(src, None, "realsense", msg)
+
+
+def resilient_camera(src, streams=None):
+    """Wrap an open :class:`RealSenseSource` so that it survives unplugging: reopened
+    (same serial, same streams) when librealsense's devices-changed callback sees it again."""
+    from app.devices.realsense.source import DeviceWatcher, RealSenseSource
+    from app.devices.resilient import ResilientSource
+
+    watcher = DeviceWatcher()
+    serial = src.identity.serial
+    first = [src]
+
+    def factory():
+        return first.pop() if first else RealSenseSource(serial, streams)
+
+    wrapped = ResilientSource(factory, available=watcher.present)
+    wrapped.watcher = watcher
+    return wrapped
 
 
 def _open_sim(surface, scale, seed, sim_config, message, fell_back=False) -> OpenedRig:

@@ -205,7 +205,8 @@ class ResilientSource:
             if kind == "ok":
                 self.last_good = val
                 self.stats.frames += 1
-                self._set_status(STREAMING, "")
+                if self.status != STREAMING:
+                    self._set_status(STREAMING, "")
                 return ReadResult(val, True, STREAMING)
             if kind == "stuck":
                 self._drop(f"{self.identity.name} {self.identity.serial} stopped answering (a read took more "

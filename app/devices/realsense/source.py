@@ -222,7 +222,7 @@ class RealSenseSource:
         else:
             devices = list(rs.context().query_devices())
             if not devices:
-                raise NoDevice("no RealSense camera is connected")
+                raise NoDevice("no RealSense camera is connected" + (f" (wanted serial {serial})" if serial else ""))
             infos = [device_info(d) for d in devices]
             if serial is None:
                 info = infos[0]
@@ -308,10 +308,15 @@ class RealSenseSource:
         if self.closed:
             raise DeviceDisconnected("the RealSense source is closed")
         rs = self._rs
-        fs = self._wait(timeout_s)
-        if fs is None and self._playback is not None and self.loop:
-            self._restart()
-            fs = self._wait(timeout_s)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            fs = self._wait(max(0.0, deadline - time.monotonic()))
+            if fs is None and self._playback is not None and self.loop and self._ended():
+                self._restart()
+                fs = self._wait(max(0.001, deadline - time.monotonic()))
+            # streams at different rates can give sets without one of them: wait for a whole one
+            if fs is None or (fs.get_depth_frame() and fs.get_color_frame()) or time.monotonic() >= deadline:
+                break
         if fs is None:
             if self._playback is not None and self._ended():
                 raise RecordingEnded(f"recording {self.bag} ended")
@@ -322,7 +327,7 @@ class RealSenseSource:
             fs = self._align.process(fs)
         d, c = fs.get_depth_frame(), fs.get_color_frame()
         if not d or not c:
-            raise TimeoutError("an incomplete frame set arrived (depth or colour missing)")
+            raise TimeoutError(f"no complete depth + colour frame set within {timeout_s:g} s")
         depth = np.array(d.get_data(), dtype=np.uint16, copy=True)
         if self._register is not None:
             z = self._register(depth.astype(np.float32) * np.float32(self.depth_unit_mm))
