@@ -155,22 +155,34 @@ def footprint_mask(white: np.ndarray, black: np.ndarray, rel_threshold: float = 
     def grey(im):
         return cv2.cvtColor(im, cv2.COLOR_BGR2GRAY) if im.ndim == 3 else im
     diff = cv2.subtract(grey(white), grey(black)).astype(np.float32)
-    diff = cv2.GaussianBlur(diff, (5, 5), 1.0)
-    hi = float(np.percentile(diff, 99.0))
+    smooth = cv2.GaussianBlur(diff, (5, 5), 1.0)
+    hi = float(np.percentile(smooth, 99.0))
     if hi < 8.0:
         raise AreaDetectionError("the projector's light is not visible in the colour frame (white and black "
                                  "frames differ by less than 8 grey levels): check the projector and the exposure")
-    m = (diff > rel_threshold * hi).astype(np.uint8)
-    m = cv2.morphologyEx(m, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+    coarse = (smooth > rel_threshold * hi).astype(np.uint8)
+    coarse = cv2.morphologyEx(coarse, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(coarse, connectivity=8)
     if n < 2:
         raise AreaDetectionError("no projector footprint found in the colour frame")
     big = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
     mask = (labels == big).astype(np.uint8)
-    # fill holes (dark spots, shadows inside the footprint stay out only if they touch the edge)
     cnts, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     filled = np.zeros_like(mask)
     cv2.drawContours(filled, cnts, -1, 1, thickness=cv2.FILLED)
+    # the edge itself at half the LOCAL brightness (a global threshold low enough for the
+    # footprint's dim far side moves the bright side's edges outwards): within a band
+    # along the boundary, pixels must also reach half the brightest lit pixel nearby
+    lit = cv2.GaussianBlur(diff, (3, 3), 0.6)
+    local = cv2.dilate(lit * filled, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (15, 15)))
+    fine = lit > 0.5 * local
+    band = filled.astype(bool) & ~cv2.erode(filled, np.ones((9, 9), np.uint8)).astype(bool)
+    m = (filled.astype(bool) & ~(band & ~fine)).astype(np.uint8)
+    # dark texture (gaps between floor planks) makes notches in the band: close them
+    m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+    big = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    filled = (labels == big)
     return filled.astype(bool)
 
 
@@ -189,8 +201,10 @@ def footprint_corners(mask: np.ndarray, window_px: float | None = None) -> np.nd
     diag = [-(x + y), x - y, x + y, -x + y]          # TL, TR, BR, BL extremes
     if window_px is None:
         w = math.sqrt(cv2.contourArea(c.astype(np.float32)))
-        window_px = max(6.0, 0.08 * w)
+        window_px = max(8.0, 0.15 * w)
     corners = np.zeros((4, 2))
+    mom = cv2.moments(m, binaryImage=True)
+    centre = np.array([mom["m10"] / mom["m00"], mom["m01"] / mom["m00"]])
     for i, score in enumerate(diag):
         k = int(np.argmax(score))
         corners[i] = c[k]
@@ -206,15 +220,24 @@ def footprint_corners(mask: np.ndarray, window_px: float | None = None) -> np.nd
                 if dist > 0.25 * window_px:       # skip the rounded tip itself
                     bucket.append(c[j])
         if len(ahead) >= 3 and len(behind) >= 3:
-            l1 = _fit_line(np.array(ahead))
-            l2 = _fit_line(np.array(behind))
+            # boundary pixel centres lie half a pixel inside the lit/unlit edge: move
+            # each line out by 0.5 px along its outward normal before intersecting
+            l1 = _outward(_fit_line(np.array(ahead)), centre)
+            l2 = _outward(_fit_line(np.array(behind)), centre)
             p = _intersect_lines(l1, l2)
             if p is not None and np.hypot(*(p - c[k])) < window_px:
                 corners[i] = p
-    # contour points are pixel centres of the boundary pixels: the lit/unlit boundary is
-    # half a pixel further out, along the corner's outward diagonal
-    out = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], np.float64) * 0.5
-    return corners + out
+                continue
+        corners[i] = c[k] + np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]][i]) * 0.5
+    return corners
+
+
+def _outward(line, centre):
+    m, d = line
+    nrm = np.array([-d[1], d[0]])
+    if nrm @ (m - centre) < 0:
+        nrm = -nrm
+    return m + 0.5 * nrm, d
 
 
 def _fit_line(pts: np.ndarray):
