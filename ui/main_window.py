@@ -87,9 +87,9 @@ class MainWindow(QMainWindow):
         self.pages = {"devices": self.devices_page}
         for key, title in STEPS:
             if key not in self.pages:
-                self.pages[key] = PendingPage(key, title)
-                if self.pages[key].missing:
-                    self.session.set_step(key, StepStatus("unavailable", "needs " + ", ".join(self.pages[key].missing)))
+                self.pages[key] = page = PendingPage(key, title)
+                why = ("needs " + ", ".join(page.missing)) if page.missing else "its GUI page is not built yet"
+                self.session.set_step(key, StepStatus("unavailable", why))
             item = QListWidgetItem()
             item.setData(Qt.ItemDataRole.UserRole, key)
             self.sidebar.addItem(item)

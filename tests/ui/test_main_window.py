@@ -124,9 +124,11 @@ def test_step_gates_and_override_warning(qtbot, win):
     from ui.main_window import PENDING, module_available
 
     for i, key in enumerate(["camera", "projector", "area", "live"], start=1):
-        missing = not all(module_available(m) for m in PENDING[key][0])
-        assert win.sidebar.item(i).text().endswith("not yet available") == missing
-        assert (win.session.steps[key].state == "unavailable") == missing
+        missing = [m for m in PENDING[key][0] if not module_available(m)]
+        assert win.sidebar.item(i).text().endswith("not yet available")
+        st = win.session.steps[key]
+        assert st.state == "unavailable" and not st.passable
+        assert st.message == ("needs " + ", ".join(missing) if missing else "its GUI page is not built yet")
     win.sidebar.setCurrentRow(2)  # Projector calibration before Devices passed: refused
     assert s.current_step == "devices" and win.sidebar.currentRow() == 0
     s.set_step("devices", StepStatus("failed", "no depth"))

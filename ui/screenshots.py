@@ -1,0 +1,100 @@
+"""Screenshots of every step of the GUI on the virtual rig, for the docs.
+
+    python -m ui.screenshots [--out docs/images] [--scale 0.5]
+
+Runs on Qt's offscreen platform with two screens (the app's and a 1920x1080
+projector screen), connects the virtual rig, shows the test pattern on the
+projector, and saves one PNG per step (``gui-1-devices.png``, ...). Files are
+written atomically; existing ones are replaced only with ``--overwrite``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+SCREENS = {"screens": [
+    {"name": "main", "x": 0, "y": 0, "width": 1400, "height": 860, "dpr": 1.0},
+    {"name": "projector", "x": 1400, "y": 0, "width": 1920, "height": 1080, "dpr": 1.0},
+]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m ui.screenshots", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=Path, default=Path("docs/images"))
+    ap.add_argument("--scale", type=float, default=0.5, help="virtual rig resolution factor (default 0.5)")
+    ap.add_argument("--overwrite", action="store_true")
+    args = ap.parse_args(argv)
+
+    from app.session import STEPS
+
+    names = [f"gui-{i + 1}-{key}.png" for i, (key, _) in enumerate(STEPS)]
+    from app.io import check_writable
+
+    try:
+        check_writable([args.out / n for n in names], args.overwrite)
+    except FileExistsError as exc:
+        print(f"screenshots: error: {exc}", file=sys.stderr)
+        return 2
+    cfg = Path(tempfile.mkdtemp()) / "screens.json"
+    cfg.write_text(json.dumps(SCREENS))
+    os.environ["QT_QPA_PLATFORM"] = f"offscreen:configfile={cfg}"
+
+    import types
+
+    from PySide6.QtCore import QSettings
+    from PySide6.QtWidgets import QApplication
+
+    from app.io import atomic_write_bytes
+    from ui.app import build_window
+
+    app = QApplication(sys.argv[:1])
+    opts = types.SimpleNamespace(rig="sim", surface="wavy", projector_screen="projector", calib=None, live=False,
+                                 sim_scale=args.scale)
+    settings = QSettings(str(cfg.with_name("settings.ini")), QSettings.Format.IniFormat)
+    win = build_window(opts, app, settings)
+    win.resize(1400, 860)
+    win.show()
+    page = win.devices_page
+
+    def spin_until(cond, timeout_s=120.0):
+        t0 = time.monotonic()
+        while not cond():
+            if time.monotonic() - t0 > timeout_s:
+                raise TimeoutError("the virtual rig did not deliver frames in time")
+            app.processEvents()
+            time.sleep(0.005)
+
+    page.connect_device()
+    spin_until(lambda: page.preview.frames_shown >= 2)
+    page._test_pattern()
+    n = page.preview.frames_shown
+    spin_until(lambda: page.preview.frames_shown >= n + 4)  # the grid is in the camera's view now
+    args.out.mkdir(parents=True, exist_ok=True)
+    from PySide6.QtCore import QBuffer, QIODevice
+
+    def save(widget_pixmap, path: Path) -> None:
+        buf = QBuffer()
+        buf.open(QIODevice.OpenModeFlag.WriteOnly)
+        widget_pixmap.save(buf, "PNG")
+        atomic_write_bytes(path, bytes(buf.data()))
+        print(path)
+
+    for i, (key, _) in enumerate(STEPS):
+        win.session.set_current_step(key)  # the model, not the sidebar: no gate, nothing overridden
+        app.processEvents()
+        if key == "devices":
+            page.timer.stop()  # freeze the preview for a stable picture
+        save(win.grab(), args.out / names[i])
+    win.ask_unsaved = lambda: "discard"
+    win.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
