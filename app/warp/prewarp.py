@@ -90,12 +90,13 @@ class ContentGrid:
 
 
 def _coarse_grid(size: tuple[int, int], step: int):
-    """Coarse projector sample positions at the centres of step x step blocks, or the
-    pixel grid with a remap-based upsample when the size is not a multiple of step."""
+    """Coarse projector sample positions at the centres of step x step blocks, plus one
+    ring outside the image so that every pixel is interpolated, never extrapolated.
+    ``aligned``: the size is a multiple of step (upsampling by ``cv2.resize``)."""
     w, h = size
     nx, ny = -(-w // step), -(-h // step)
-    us = (np.arange(nx) + 0.5) * step - 0.5
-    vs = (np.arange(ny) + 0.5) * step - 0.5
+    us = (np.arange(-1, nx + 1) + 0.5) * step - 0.5
+    vs = (np.arange(-1, ny + 1) + 0.5) * step - 0.5
     return us, vs, (w % step == 0 and h % step == 0)
 
 
@@ -115,8 +116,8 @@ class _MapBase:
         self.us, self.vs, self._aligned = _coarse_grid(self.proj_size, self.step)
         w, h = self.proj_size
         if not self._aligned:
-            xs = (np.arange(w, dtype=np.float32) + 0.5) / self.step - 0.5
-            ys = (np.arange(h, dtype=np.float32) + 0.5) / self.step - 0.5
+            xs = (np.arange(w, dtype=np.float32) + 0.5) / self.step + 0.5     # index in the padded grid
+            ys = (np.arange(h, dtype=np.float32) + 0.5) / self.step + 0.5
             self._up_x, self._up_y = np.meshgrid(xs, ys)
         self.T_plane_depth = invert_T(area.T_color_plane) @ cal.T_color_depth
         self.T_depth_proj = invert_T(cal.T_color_depth) @ invert_T(cal.T_proj_color)
@@ -134,7 +135,10 @@ class _MapBase:
         self.coarse = c
         w, h = self.proj_size
         if self._aligned:
-            self._full = cv2.resize(c, (w, h), dst=self._full, interpolation=cv2.INTER_LINEAR)
+            s = self.step
+            self._padded = cv2.resize(c, (w + 2 * s, h + 2 * s), dst=getattr(self, "_padded", None),
+                                      interpolation=cv2.INTER_LINEAR)
+            self._full = self._padded[s:s + h, s:s + w]
         else:
             self._full = cv2.remap(c, self._up_x, self._up_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         self.map1, self.map2 = cv2.convertMaps(self._full, None, cv2.CV_16SC2)
