@@ -110,6 +110,39 @@ def bench_rig(surfaces=SURFACES, n: int = 10, scale: float = 1.0, seed: int = 0,
     return res
 
 
+def remap_floor_ms(reps: int = 30) -> float:
+    """Median ms of one cv2.remap of a 1920x1080 BGR frame with fixed-point maps (the
+    floor every pre-warp pays; the live budget for refine + warp is about this)."""
+    import cv2
+
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 256, (1080, 1920, 3), dtype=np.uint8)
+    yy, xx = np.mgrid[0:1080, 0:1920].astype(np.float32)
+    m1, m2 = cv2.convertMaps(xx + 0.3 * np.sin(yy / 50), yy + 0.3 * np.cos(xx / 70), cv2.CV_16SC2)
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        cv2.remap(img, m1, m2, cv2.INTER_LINEAR)
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts) * 1e3)
+
+
+def time_refine(make, frames: np.ndarray, reps: int = 40) -> float:
+    """Median ms per frame of one refiner over ``reps`` frames (cycling the sequence)."""
+    r = make()
+    ts = []
+    try:
+        for i in range(reps):
+            f = frames[i % len(frames)]
+            t = time.perf_counter()
+            r.refine(f)
+            ts.append(time.perf_counter() - t)
+    finally:
+        if hasattr(r, "close"):
+            r.close()
+    return float(np.median(ts) * 1e3)
+
+
 CLEARGRASP = "depth-d435-cleargrasp"
 
 
@@ -235,14 +268,22 @@ def dispatch(args) -> int:
         print(f"omnisurface: error: {data} is not a folder", file=sys.stderr)
         return 2
     rig = bench_rig(surfaces, args.frames, args.scale, args.seed, args.holes, with_rs)
+    # timing on its own: 40 frames per method on the first surface, and the remap floor
+    frames, truth, _, K = rig_frames(surfaces[0], 8, args.scale, args.seed, args.holes)
+    h, w = truth.shape
+    timing = {"surface": surfaces[0], "size": [w, h], "remap_floor_ms": remap_floor_ms(),
+              "refine_ms": {name: time_refine(mk, frames) for name, mk in methods((w, h), K, with_rs).items()}}
     cg = None
     if Path(data).is_dir():
         cg = bench_cleargrasp(Path(data), with_librealsense=with_rs)
     else:
         print(f"omnisurface: ClearGrasp data not found at {data}; real-frame figures skipped", file=sys.stderr)
     if args.json:
-        print(json.dumps({"rig": rig, "cleargrasp": cg, "frames": args.frames, "scale": args.scale,
-                          "holes": args.holes, "seed": args.seed}))
+        print(json.dumps({"rig": rig, "cleargrasp": cg, "timing": timing, "frames": args.frames,
+                          "scale": args.scale, "holes": args.holes, "seed": args.seed}))
     else:
         print_table(rig, cg)
+        print(f"\ntiming on {timing['surface']} {w}x{h}, median of 40 frames (ms): "
+              + ", ".join(f"{k} {v:.2f}" for k, v in timing["refine_ms"].items())
+              + f"; one cv2.remap of 1920x1080 (fixed-point maps): {timing['remap_floor_ms']:.2f}")
     return 0

@@ -115,13 +115,13 @@ class DepthRefiner:
             raise ValueError(f"depth frame must be numeric (mm), got dtype {z.dtype}")
         if z.dtype != np.float32:
             z = z.astype(np.float32)
-        valid = z > 0                         # NaN compares False: invalid too
-        z = np.where(valid, z, np.float32(0))
-        if not valid.any():
+        z = np.fmax(z, np.float32(0))          # NaN and negative depths -> 0 (invalid)
+        mask = cv2.compare(z, 0.0, cv2.CMP_GT)  # uint8 0/255, faster than a boolean array
+        if not cv2.countNonZero(mask):
             return np.zeros(z.shape, np.float32)
         if self.mode == "paper":
-            return self._paper(z, valid)
-        return self._default(z, valid)
+            return self._paper(z, mask > 0)
+        return self._default(z, mask)
 
     # --- the paper ----------------------------------------------------------------------
     def _paper(self, z: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -136,22 +136,22 @@ class DepthRefiner:
         return _upsample(out, f, (h, w))
 
     # --- ours ---------------------------------------------------------------------------
-    def _default(self, z: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    def _default(self, z: np.ndarray, mask: np.ndarray) -> np.ndarray:
         p = self.params
         f = int(p["decimate"])
         h, w = z.shape
         if f > 1:
-            # block means of z * valid (z is 0 where invalid) and of valid; the mask
-            # as bytes of value f*f, whose block mean is the exact count of valid pixels
+            # block means of z * valid (z is 0 where invalid) and of the 0/255 mask,
+            # whose rounded mean still gives the exact count of valid pixels (f*f < 255)
             zs = _decimate(z, f)
-            if f * f <= 255:
-                cnt = _decimate(np.multiply(valid, f * f, dtype=np.uint8), f)
-                frac = cnt.astype(np.float32) * np.float32(1 / (f * f))
+            if f * f < 255:
+                cnt = np.rint(_decimate(mask, f).astype(np.float32) * np.float32(f * f / 255.0))
+                frac = cnt * np.float32(1 / (f * f))
             else:
-                frac = _decimate(valid.astype(np.float32), f)
+                frac = _decimate((mask > 0).astype(np.float32), f)
             m = np.divide(zs, frac, out=np.zeros_like(zs), where=frac > 1e-6)
         else:
-            m, frac = z, valid.astype(np.float32)
+            m, frac = z, (mask > 0).astype(np.float32)
         mv = frac > 1e-6
         mean, count = self._temporal(m, mv)
         conf = (count * np.maximum(frac, np.float32(0.25) * (count > 0))).astype(np.float32)
@@ -268,14 +268,14 @@ def _upsample_edges(coarse: np.ndarray, f: int, z: np.ndarray, thr_mm, thr_rel, 
     """Bilinear upsampling, except at depth steps: a valid input pixel (z > 0) whose
     bilinear value is more than ``thr_mm + thr_rel * z`` from its own measurement,
     in a coarse pixel whose 3x3 neighbourhood spans more than ``step_mm`` (a step,
-    not noise), takes the coarse value (of those 3x3) nearest that measurement, so a
-    step stays a step instead of a ramp f pixels wide. Only the input pixels of the
+    not noise), takes whichever of the bilinear value and those 3x3 coarse depths is
+    closest to its measurement, so a step stays a step instead of a ramp f pixels
+    wide. Only the input pixels of the
     coarse pixels next to a step are looked at."""
     h, w = z.shape
     out = _upsample(coarse, f, (h, w))
     kernel = np.ones((3, 3), np.uint8)
-    span = cv2.dilate(coarse, kernel) - cv2.erode(coarse, kernel)
-    by, bx = np.nonzero(span > step_mm)
+    by, bx = np.nonzero(cv2.dilate(coarse, kernel) - cv2.erode(coarse, kernel) > step_mm)
     if by.size == 0:
         return out
     oy, ox = np.divmod(np.arange(f * f), f)
@@ -291,14 +291,10 @@ def _upsample_edges(coarse: np.ndarray, f: int, z: np.ndarray, thr_mm, thr_rel, 
         return out
     ch, cw = coarse.shape
     cy, cx = ys // f, xs // f
-    best = out[ys, xs]
-    err = np.abs(best - zr)
-    for dy in (-1, 0, 1):
-        for dx in (-1, 0, 1):
-            c = coarse[np.clip(cy + dy, 0, ch - 1), np.clip(cx + dx, 0, cw - 1)]
-            e = np.abs(c - zr)
-            take = e < err
-            best = np.where(take, c, best)
-            err = np.where(take, e, err)
-    out[ys, xs] = best
+    d = np.array([-1, 0, 1])
+    ry = np.clip(cy[None, :] + np.repeat(d, 3)[:, None], 0, ch - 1)
+    rx = np.clip(cx[None, :] + np.tile(d, 3)[:, None], 0, cw - 1)
+    cand = np.concatenate([coarse[ry, rx], out[ys, xs][None]])     # 9 neighbours + the bilinear value
+    pick = np.argmin(np.abs(cand - zr[None]), axis=0)
+    out[ys, xs] = cand[pick, np.arange(ys.size)]
     return out
