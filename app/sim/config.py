@@ -29,6 +29,15 @@ class DepthNoise:
     grazing_deg: float = 78.0       # invalid beyond this angle between ray and normal
     min_z_mm: float = 195.0         # D435 minimum Z at 848x480
     max_z_mm: float = 10000.0
+    # The projector's own light in the IR images (librealsense issue 1070). ``light`` is the
+    # projector light on a point: albedo x linear projector level x irradiance factor (1 = full
+    # white, head-on, at the lighting's reference distance). Above ``projector_threshold`` the
+    # excess e = (light - threshold) / (1 - threshold), clipped to [0, 1], multiplies the noise
+    # sigma by (1 + projector_noise_gain * e) and adds projector_dropout * e to the dropout rate.
+    projector_light: bool = True
+    projector_threshold: float = 0.15
+    projector_noise_gain: float = 1.5
+    projector_dropout: float = 0.2
 
 
 @dataclass

@@ -291,6 +291,38 @@ class VirtualRig:
             valid[idx[self._blocked(hits.P[idx], hits.kind[idx], c)]] = False
         self._depth_geom = {"z": z.reshape(h, w).astype(np.float32), "valid": valid.reshape(h, w),
                             "hit": (hits.kind > 0).reshape(h, w)}
+        if nz.projector_light:
+            # where each depth pixel's point is in the projector image and how strongly the
+            # projector lights it (albedo x irradiance factor; 1 = white albedo, head-on, at the
+            # reference distance), for the projector light that pollutes the depth
+            proj = cfg.projector
+            pw, ph = proj.size
+            c_proj = cfg.T_world_proj[:3, 3]
+            P = np.where(valid[:, None], hits.P, 0.0)
+            Pp = apply_T(invert_T(cfg.T_world_proj), P)
+            u, v, front = proj.project(Pp)
+            to_p = c_proj[None, :] - P
+            dist_p = np.linalg.norm(to_p, axis=1)
+            cos_i = np.einsum("ij,ij->i", hits.n, to_p) / np.where(valid, dist_p, 1.0)
+            lit = valid & front & (u > -0.5) & (u < pw - 0.5) & (v > -0.5) & (v < ph - 0.5) & (cos_i > 0)
+            idx = np.nonzero(lit)[0]
+            lit[idx[self._blocked(hits.P[idx], hits.kind[idx], c_proj)]] = False
+            albedo = np.zeros(lit.size, np.float32)
+            on_s = lit & (hits.kind == 1)
+            if np.any(on_s):
+                albedo[on_s] = self.surface.albedo(hits.P[on_s, 0], hits.P[on_s, 1]).mean(axis=1)
+            on_b = lit & (hits.kind == 2)
+            if np.any(on_b):
+                tu, tv = self.board.texture_coords(hits.bx[on_b], hits.by[on_b])
+                albedo[on_b] = _sample(self.board.texture, tu, tv)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                factor = cfg.lighting.ref_distance_mm ** 2 * cos_i / (Pp[:, 2] * dist_p)
+            gain = np.where(lit, albedo * factor, 0.0).astype(np.float32)
+            map_u = np.where(lit, u, -1e5).astype(np.float32).reshape(h, w)
+            map_v = np.where(lit, v, -1e5).astype(np.float32).reshape(h, w)
+            m1, m2 = cv2.convertMaps(map_u, map_v, cv2.CV_16SC2)
+            self._depth_geom.update({"proj_map1": m1, "proj_map2": m2, "proj_gain": gain.reshape(h, w),
+                                     "proj_uv": (map_u, map_v)})
         return self._depth_geom
 
     # --- rendering ------------------------------------------------------------------------
@@ -374,9 +406,30 @@ class VirtualRig:
         if nz.enabled:
             fx = cfg.depth.K[0, 0]
             sigma = z * z * np.float32(nz.subpixel / (fx * cfg.baseline_mm))
+            # bright projector light on a point washes out the emitter's pattern in the IR
+            # images: more matching noise and more dropouts, growing with the light above a
+            # threshold (DepthNoise.projector_*)
+            excess = None
+            if nz.projector_light and "proj_gain" in geom:
+                img = self._visible_projector_image()
+                grey = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+                if int(grey.max()) > 0:
+                    light = cfg.lighting
+                    lut = (light.projector_black + (1 - light.projector_black)
+                           * (np.arange(256, dtype=np.float32) / 255.0) ** light.projector_gamma).astype(np.float32)
+                    sampled = cv2.remap(grey, geom["proj_map1"], geom["proj_map2"], cv2.INTER_LINEAR,
+                                        borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+                    excess = np.clip((lut[sampled] * geom["proj_gain"] - np.float32(nz.projector_threshold))
+                                     / np.float32(1.0 - nz.projector_threshold), 0.0, 1.0)
+                    if not excess.any():
+                        excess = None
+            if excess is not None:
+                sigma *= 1.0 + np.float32(nz.projector_noise_gain) * excess
             z += sigma * self._rng.standard_normal(z.shape, dtype=np.float32)
-            if nz.dropout > 0:
-                valid &= self._rng.random(z.shape, dtype=np.float32) >= nz.dropout
+            if nz.dropout > 0 or excess is not None:
+                p_drop = np.float32(nz.dropout) if excess is None else (
+                    np.float32(nz.dropout) + np.float32(nz.projector_dropout) * excess)
+                valid &= self._rng.random(z.shape, dtype=np.float32) >= p_drop
             if nz.holes > 0:
                 field = cv2.GaussianBlur(self._rng.standard_normal(z.shape, dtype=np.float32), (0, 0), 8.0)
                 valid &= field < np.quantile(field, 1.0 - nz.holes)
