@@ -147,7 +147,10 @@ def _draw_text(img, grid, sym: Symbol) -> None:
     # content rows go down: a counter-clockwise rotation in the plane is clockwise in rows
     c, s = math.cos(a) / SS, math.sin(a) / SS
     A = np.array([[c, s], [-s, c]])
-    half = np.array([(cw - 1) / 2, (ch - 1) / 2])
+    # centred on the box from the top of the ink to the baseline (descenders hang below)
+    ink = np.nonzero(canvas[:pad + th].any(axis=1))[0]
+    top = float(ink[0]) if ink.size else float(pad)
+    half = np.array([(cw - 1) / 2, (top + pad + th - 1) / 2])
     corners = (np.array([[0, 0], [cw, 0], [cw, ch], [0, ch]]) - half) @ A.T + centre_px
     x0, y0 = (np.floor(corners.min(axis=0)) - 1).astype(int)
     x1, y1 = (np.ceil(corners.max(axis=0)) + 2).astype(int)

@@ -438,8 +438,10 @@ def compute_area(cal, footprint: np.ndarray, depth_raw_mm: np.ndarray, surface_m
     ix = np.clip(((valid_pts[:, 0] - lo[0]) / cell_mm).astype(int), 0, shape[1] - 1)
     iy = np.clip(((hi[1] - valid_pts[:, 1]) / cell_mm).astype(int), 0, shape[0] - 1)   # rows go down = -y
     raster[iy, ix] = 1
-    # depth samples are ~1-2 mm apart: close the raster, then keep the interior
-    k = max(3, int(round(4.0 / cell_mm)) | 1)
+    # depth samples are Z / fx apart (1.2 mm at 0.5 m for the D435 at 848x480): close
+    # the raster over a few sample spacings
+    spacing = float(np.median(pts[:, 2])) / cal.depth.fx
+    k = max(3, int(math.ceil(2.5 * max(spacing, 1.6) / cell_mm)) | 1)
     raster = cv2.morphologyEx(raster, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
     if margin_mm > 0:
         mk = int(round(2 * margin_mm / cell_mm)) | 1

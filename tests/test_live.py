@@ -1,0 +1,204 @@
+"""The live pipeline on a quarter-resolution virtual rig and on fake devices."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from app.content import GridContent, Symbol, SymbolScene
+from app.devices.base import DeviceDisconnected, FrameSet
+from app.live import LivePipeline
+from app.sim import RigConfig, VirtualRig
+from app.surface.area import detect_projection_area
+from app.warp.geometry import invert_T, transform
+
+SCALE = 0.25
+
+
+@pytest.fixture(scope="module")
+def setup():
+    rig = VirtualRig("plane", RigConfig(seed=2).scaled(SCALE))
+    cal = rig.truth.calibration()
+    area = detect_projection_area(rig.camera, rig.projector, cal)
+    return rig, cal, area
+
+
+def shown(rig):
+    return rig._shown[-1][1]
+
+
+def board_pose(T_world_plane, x, y, height):
+    """A board lying flat ``height`` mm above the plane at plane (x, y), facing the devices."""
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])            # board z away from the devices
+    T[:3, 3] = [x, y, height]
+    return T_world_plane @ T
+
+
+def test_each_frame_is_shown_and_black_outside_the_area(setup):
+    rig, cal, area = setup
+    live = LivePipeline(rig.camera, rig.projector, cal, GridContent(spacing_mm=20.0), area=area)
+    assert live.step()
+    img = shown(rig)
+    assert img.shape[:2] == (rig.projector.size[1], rig.projector.size[0])
+    # projector pixels whose true landing point is outside the correction area show black
+    w, h = rig.projector.size
+    uu, vv = np.meshgrid(np.arange(0, w, 3), np.arange(0, h, 3))
+    Pw = rig.truth.projector_points(uu.ravel(), vv.ravel())
+    xy = transform(invert_T(rig.config.T_world_color @ area.T_color_plane), Pw)[:, :2]
+    W, H = area.size_mm
+    out = (xy[:, 0] < -2) | (xy[:, 0] > W + 2) | (xy[:, 1] < -2) | (xy[:, 1] > H + 2)
+    vals = img[vv.ravel(), uu.ravel()].max(axis=-1)
+    assert vals[out].max() == 0
+    assert vals[~out].max() == 255
+    s = live.stats()
+    for k in ("refine_ms", "intersect_ms", "upsample_ms", "remap_ms", "total_ms"):
+        assert s["stages_ms"][k] is not None and s["stages_ms"][k] >= 0
+    assert s["latency_ms"] >= s["stages_ms"]["total_ms"]
+    assert s["frames"] == 1
+
+
+def test_an_object_entering_is_followed_within_two_frames(setup):
+    rig, cal, area = setup
+    live = LivePipeline(rig.camera, rig.projector, cal, GridContent(), area=area)
+    for _ in range(3):
+        live.step()
+    T_world_plane = rig.config.T_world_color @ area.T_color_plane
+    W, H = area.size_mm
+    rig.place_board("chess:5x4:20", board_pose(T_world_plane, W / 2 - 50, H / 2 + 40, 80.0))
+    try:
+        live.step()
+        live.step()
+        # where the truth says projector rays land on the board, the warp's surface points agree
+        w = live.warper
+        uu, vv = np.meshgrid(w.us, w.vs)
+        Pw = rig.truth.projector_points(uu.ravel(), vv.ravel())
+        Pt = transform(invert_T(T_world_plane), Pw)
+        Pe = w.coarse_plane.reshape(-1, 3)
+        on_board = np.isfinite(Pt[:, 2]) & (Pt[:, 2] > 75)
+        assert on_board.sum() > 10
+        # interior of the board (away from its edges, where depth smoothing blends)
+        b = rig.board
+        Pb = transform(invert_T(b.T_world_board), np.where(np.isfinite(Pw), Pw, 0.0))
+        inner = on_board & (Pb[:, 0] > b.xlim[0] + 15) & (Pb[:, 0] < b.xlim[1] - 15) & \
+            (Pb[:, 1] > b.ylim[0] + 15) & (Pb[:, 1] < b.ylim[1] - 15)
+        assert inner.sum() > 3
+        assert np.nanmax(np.abs(Pe[inner, 2] - Pt[inner, 2])) < 3.0
+    finally:
+        rig.set_board(None)
+
+
+def test_freeze_surface_keeps_the_warp(setup):
+    rig, cal, area = setup
+    live = LivePipeline(rig.camera, rig.projector, cal, GridContent(), area=area, freeze_surface=True)
+    live.step()
+    before = live.warper.coarse.copy()
+    T_world_plane = rig.config.T_world_color @ area.T_color_plane
+    rig.place_board("chess:5x4:20", board_pose(T_world_plane, 40, 40, 80.0))
+    try:
+        live.step()
+        assert np.array_equal(before, live.warper.coarse)
+        # content changes still show
+        live.set_content(SymbolScene([Symbol("stop", (area.size_mm[0] / 2, area.size_mm[1] / 2), 60.0)]))
+        live.step()
+        assert not np.array_equal(shown(rig), np.zeros_like(shown(rig)))
+    finally:
+        rig.set_board(None)
+
+
+class FlakySource:
+    """Frames from a real source, then DeviceDisconnected."""
+
+    def __init__(self, inner, n):
+        self.inner, self.n = inner, n
+        self.identity, self.color_model, self.depth_model = inner.identity, inner.color_model, inner.depth_model
+        self.T_color_depth, self.depth_unit_mm = inner.T_color_depth, inner.depth_unit_mm
+
+    def read(self, timeout_s=1.0):
+        if self.n <= 0:
+            raise DeviceDisconnected("unplugged")
+        self.n -= 1
+        return self.inner.read(timeout_s)
+
+    def close(self):
+        pass
+
+
+@pytest.mark.parametrize("mode", ["freeze", "blank"])
+def test_disconnect_holds_the_surface(setup, mode):
+    rig, cal, area = setup
+    live = LivePipeline(FlakySource(rig.camera, 2), rig.projector, cal, GridContent(), area=area,
+                        on_disconnect=mode)
+    assert live.step() and live.step()
+    last = shown(rig).copy()
+    surface = live.surface_mm.copy()
+    assert not live.step()
+    assert not live.connected and "unplugged" in live.last_error
+    if mode == "blank":
+        assert shown(rig).max() == 0
+    else:
+        assert np.array_equal(shown(rig), last)
+    assert np.array_equal(live.surface_mm, surface)
+    # new content is rendered on the held surface
+    live.set_content(SymbolScene([Symbol("target", (area.size_mm[0] / 2, area.size_mm[1] / 2), 60.0)]))
+    assert not np.array_equal(shown(rig), last)
+    with pytest.raises(ValueError, match="on_disconnect"):
+        LivePipeline(rig.camera, rig.projector, cal, GridContent(), area=area, on_disconnect="explode")
+
+
+class FastSource:
+    """Serves pre-rendered frame sets as fast as asked (a camera faster than the pipeline)."""
+
+    def __init__(self, inner, frames):
+        self.inner = inner
+        self.bank = frames
+        self.count = 0
+        self.identity, self.color_model, self.depth_model = inner.identity, inner.color_model, inner.depth_model
+        self.T_color_depth, self.depth_unit_mm = inner.T_color_depth, inner.depth_unit_mm
+
+    def read(self, timeout_s=1.0):
+        time.sleep(0.002)
+        fs = self.bank[self.count % len(self.bank)]
+        self.count += 1
+        return FrameSet(fs.color, fs.depth_raw, fs.depth_unit_mm, fs.color_timestamp_ms, fs.depth_timestamp_ms,
+                        self.count, self.count)
+
+    def close(self):
+        pass
+
+
+class SlowProjector:
+    def __init__(self, size):
+        self.size = size
+        self.shown = 0
+        self.lock = threading.Lock()
+
+    def show(self, image):
+        time.sleep(0.03)
+        with self.lock:
+            self.shown += 1
+
+
+def test_threaded_run_drops_stale_frames(setup):
+    rig, cal, area = setup
+    src = FastSource(rig.camera, [rig.camera.read() for _ in range(2)])
+    proj = SlowProjector(rig.projector.size)
+    live = LivePipeline(src, proj, cal, GridContent(), area=area)
+    live.start()
+    try:
+        t0 = time.perf_counter()
+        while proj.shown < 5 and time.perf_counter() - t0 < 20:
+            time.sleep(0.02)
+    finally:
+        live.stop()
+    s = live.stats()
+    assert proj.shown >= 5 and s["frames"] == proj.shown
+    # the camera delivered many more frames than were shown: the stale ones were dropped
+    assert s["dropped"] > 0
+    assert src.count >= s["frames"] + s["dropped"]
+    assert s["fps"] is not None and s["fps"] > 0
+    with pytest.raises(RuntimeError):
+        live.start()
+        live.start()
+    live.stop()
