@@ -86,13 +86,16 @@ class DepthRefiner:
         d = p["decimate"]
         if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 1:
             raise ValueError(f"decimate must be an integer >= 1, got {d!r}")
-        if not (np.isfinite(p["sigma_px"]) and p["sigma_px"] > 0):
-            raise ValueError(f"sigma_px must be a positive number, got {p['sigma_px']!r}")
+        numeric = ["sigma_px"] + (["change_mm", "guide_sigma_px", "step_mm"] if mode == "default" else [])
+        if mode == "default" and p["edge_mm"] is not None:
+            numeric.append("edge_mm")
+        for name in numeric:
+            v = p[name]
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.number)) or not np.isfinite(v) or v <= 0:
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
         if mode == "default":
-            if p["edge_mm"] is not None and not (np.isfinite(p["edge_mm"]) and p["edge_mm"] > 0):
-                raise ValueError(f"edge_mm must be a positive number or None, got {p['edge_mm']!r}")
             if p["hole_fill"] not in ("smooth", "far", "mid"):
-                raise ValueError(f"hole_fill must be 'smooth' or 'far', got {p['hole_fill']!r}")
+                raise ValueError(f"hole_fill must be 'mid', 'smooth' or 'far', got {p['hole_fill']!r}")
             if int(p["temporal_frames"]) < 1:
                 raise ValueError(f"temporal_frames must be >= 1, got {p['temporal_frames']!r}")
         self.mode = mode
