@@ -516,6 +516,10 @@ class VirtualCamera:
     def exposure(self) -> float:
         return self._rig._exposure
 
+    @property
+    def auto_exposure(self) -> bool:
+        return self._rig._auto_exposure
+
     def close(self) -> None:
         self.closed = True
 
