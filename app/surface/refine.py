@@ -27,7 +27,7 @@ Two modes behind one object (``docs/depth-refinement.md`` has the measurements):
        the recursive-filter domain transform (Gastal & Oliveira 2011,
        ``cv2.ximgproc.dtFilter``, mode DTF_RF: an edge-aware first-order
        recursive filter, cost independent of sigma) guided by the depth itself
-       with its holes pre-filled (``hole_fill``: the mean of a recursive-Gaussian
+       with its holes pre-filled (a blend, ``far_weight`` 0.2, of a recursive-Gaussian
        normalized convolution and the farthest depth around), so depth steps
        larger than a few ``edge_mm`` stop the smoothing and step edges stay steps. ``edge_mm=None`` uses the recursive Gaussian instead
        (no edge preservation; for comparison).
@@ -54,7 +54,7 @@ _DEFAULTS = {
     "paper": {"sigma_px": 2.0, "decimate": 1},
     "default": {"sigma_px": 3.0, "decimate": 4, "edge_mm": 8.0, "dt_iters": 2, "temporal_frames": 8,
                 "change_mm": 2.5, "change_rel": 0.004, "persist_frames": 5, "guide_sigma_px": 12.0, "step_mm": 12.0,
-                "hole_fill": "mid"},
+                "far_weight": 0.2},
 }
 
 
@@ -70,8 +70,8 @@ class DepthRefiner:
     ``change_mm`` and ``change_rel`` (reset threshold ``change_mm + change_rel * z``),
     ``persist_frames`` (how long a pixel without measurement keeps its state),
     ``guide_sigma_px`` (scale of the hole pre-fill of the guide), ``step_mm``
-    (smallest depth step the decimated upsampling keeps sharp), ``hole_fill``
-    (``"mid"``, ``"smooth"`` or ``"far"``).
+    (smallest depth step the decimated upsampling keeps sharp), ``far_weight``
+    (0-1: how much the guide's hole fill leans to the farthest depth around).
     """
 
     def __init__(self, mode: str = "default", **params) -> None:
@@ -94,8 +94,9 @@ class DepthRefiner:
             if isinstance(v, bool) or not isinstance(v, (int, float, np.number)) or not np.isfinite(v) or v <= 0:
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
         if mode == "default":
-            if p["hole_fill"] not in ("smooth", "far", "mid"):
-                raise ValueError(f"hole_fill must be 'mid', 'smooth' or 'far', got {p['hole_fill']!r}")
+            fw = p["far_weight"]
+            if isinstance(fw, bool) or not isinstance(fw, (int, float, np.number)) or not 0 <= fw <= 1:
+                raise ValueError(f"far_weight must be a number from 0 to 1, got {fw!r}")
             if int(p["temporal_frames"]) < 1:
                 raise ValueError(f"temporal_frames must be >= 1, got {p['temporal_frames']!r}")
         self.mode = mode
@@ -188,22 +189,20 @@ class DepthRefiner:
         return mean, count
 
     def _fill_guide(self, z, conf, have, guide_sigma) -> np.ndarray:
-        """The guide of the edge-preserving filter, with its holes filled: by a
-        recursive-Gaussian normalized convolution (``hole_fill="smooth"``, the median
-        where even that does not reach), by the farthest depth around (``"far"``:
-        occlusion shadows lie on the background side of a step), or by the mean of
-        the two (``"mid"``, the default: the best of the three on the rig's
-        surfaces together, see docs/depth-refinement.md)."""
-        mode = self.params["hole_fill"]
+        """The guide of the edge-preserving filter, with its holes filled by a blend
+        of a recursive-Gaussian normalized convolution (the median where even that
+        does not reach) and the farthest depth around (occlusion shadows lie on the
+        background side of a step): ``far_weight`` 0 = all smooth, 1 = all far; the
+        default 0.2 is the best compromise measured on the rig's surfaces (see
+        docs/depth-refinement.md)."""
+        wf = np.float32(self.params["far_weight"])
         smooth = _nc_fill(z, conf, guide_sigma)
         smooth[smooth <= 0] = np.median(z[have])
-        if mode == "smooth":
+        if wf == 0:
             return np.where(have, z, smooth).astype(np.float32)
         far = _far_fill(z, have)
         far = np.where(far > 0, far, smooth)
-        if mode == "far":
-            return far.astype(np.float32)
-        return np.where(have, z, 0.5 * (far + smooth)).astype(np.float32)
+        return np.where(have, z, wf * far + (1 - wf) * smooth).astype(np.float32)
 
     def _normalized_smooth(self, z: np.ndarray, conf: np.ndarray, sigma: float, guide_sigma: float) -> np.ndarray:
         have = conf > 0

@@ -168,8 +168,8 @@ def test_bad_input_and_parameters_are_explained():
         DepthRefiner("paper", sigma_px="wide")
     with pytest.raises(ValueError, match="edge_mm"):
         DepthRefiner("default", edge_mm=-1.0)
-    with pytest.raises(ValueError, match="hole_fill"):
-        DepthRefiner("default", hole_fill="guess")
+    with pytest.raises(ValueError, match="far_weight"):
+        DepthRefiner("default", far_weight=2)
     with pytest.raises(ValueError, match="2-D"):
         DepthRefiner().refine(np.zeros((4, 4, 3), np.float32))
     # no valid depth at all: nothing to refine, all invalid
