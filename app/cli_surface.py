@@ -13,7 +13,10 @@ COMMANDS = ("evaluate", "bench", "demo")
 
 def register(sub) -> None:
     e = sub.add_parser("evaluate", help="metric accuracy of the pre-warp on the virtual rig (the paper's sec. 4.5)")
-    e.add_argument("--calib", type=Path, required=True, metavar="FILE.json", help="the calibration under test")
+    src = e.add_mutually_exclusive_group(required=True)
+    src.add_argument("--calib", type=Path, metavar="FILE.json", help="the calibration under test")
+    src.add_argument("--truth-calibration", action="store_true",
+                     help="use the virtual rig's exact calibration (the error floor of the warp itself)")
     e.add_argument("--surface", default="wavy", help="plane, wavy, corner, floor, boxes, or a .npy height map (mm)")
     e.add_argument("--spacing", type=float, default=None, metavar="MM", help="grid spacing of a .npy height map")
     e.add_argument("--method", choices=("geometric", "paper"), default="geometric")
@@ -82,13 +85,21 @@ def cmd_evaluate(args) -> int:
     if args.points < 1:
         return _fail("--points must be at least 1")
     try:
-        cal = load_calibration(args.calib)
-    except CalibrationFileError as exc:
-        return _fail(str(exc))
-    try:
         surface = load_surface(args.surface, args.spacing)
     except ValueError as exc:
         return _fail(str(exc))
+    if args.truth_calibration:
+        from app.sim import RigConfig, VirtualRig
+
+        cfg = RigConfig(seed=args.seed)
+        if args.scale != 1.0:
+            cfg = cfg.scaled(args.scale)
+        cal = VirtualRig(surface, cfg).truth.calibration()
+    else:
+        try:
+            cal = load_calibration(args.calib)
+        except CalibrationFileError as exc:
+            return _fail(str(exc))
     view = None
     if args.view:
         try:
