@@ -45,13 +45,15 @@ class ProjectorTee:
 
     ``size`` is the projector's resolution: the rig's with the virtual rig, else the
     window's. The window shows a frame of another size 1:1 at its top-left.
-    The rig's projector is fed on the frame pump's thread (the rig is not shared
-    between threads), via :meth:`apply_pending`.
+    The rig's projector is fed through ``sink`` (the rig process takes the frame
+    with its next read) or, for a rig in this process, on the frame pump's thread
+    (the rig is not shared between threads) via :meth:`apply_pending`.
     """
 
-    def __init__(self, window: ProjectorWindow | None, rig=None) -> None:
+    def __init__(self, window: ProjectorWindow | None, rig=None, sink=None) -> None:
         self.window = window
         self.rig = rig
+        self.sink = sink
         self._pending: np.ndarray | None = None
         self._lock = threading.Lock()
 
@@ -70,7 +72,9 @@ class ProjectorTee:
             raise ValueError(f"projector frame must be uint8 ({h}, {w}[, 3]), got {img.dtype} {img.shape}")
         if self.window is not None and self.window.is_open():
             self.window.show(fit_1to1(img, self.window.size))
-        if self.rig is not None:
+        if self.sink is not None:
+            self.sink(img)
+        elif self.rig is not None:
             with self._lock:
                 self._pending = img.copy()
 
@@ -119,8 +123,9 @@ class DeviceController(QObject):
             dev.close()
             return
         self.device = dev
-        self.output = ProjectorTee(self.window, dev.rig)
-        self.pump = FramePump(dev.source, before_read=self.output.apply_pending if dev.rig is not None else None)
+        self.output = ProjectorTee(self.window, dev.rig, dev.projector_sink)
+        in_process_rig = dev.rig is not None and dev.projector_sink is None
+        self.pump = FramePump(dev.source, before_read=self.output.apply_pending if in_process_rig else None)
         self.pump.failed.connect(self._pump_failed)
         self.pump.start()
         what = dev.choice.describe()

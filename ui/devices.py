@@ -15,13 +15,16 @@ from app.session import DeviceChoice
 
 @dataclass
 class OpenDevice:
-    """A connected camera: the frame ``source``, and for the virtual rig the ``rig``
-    itself (its ``projector`` receives what the projector window shows)."""
+    """A connected camera: the frame ``source``; for the virtual rig also ``rig`` (a twin
+    of the rendering rig, for its configuration and ground truth) and
+    ``projector_sink`` (shows a frame on the rendering rig's projector)."""
 
     choice: DeviceChoice
     source: object
     rig: object | None = None
     message: str = ""
+    #: where projector frames go besides the projector window (the virtual rig's projector)
+    projector_sink: object | None = None
 
     def close(self) -> None:
         self.source.close()
@@ -46,17 +49,13 @@ def open_device(choice: DeviceChoice, sim_scale: float = 1.0, seed: int = 0) -> 
     """Open ``choice`` (through ``app.devices.open.open_rig``); raises ``RuntimeError``
     with an operator-readable message."""
     if choice.kind == "sim":
-        from app.sim import RigConfig, VirtualRig, load_surface
+        from ui.rig_process import RigProcessSource
 
         try:
-            surface = load_surface(choice.surface)
-        except ValueError as exc:
+            src = RigProcessSource(choice.surface, sim_scale, seed)
+        except ValueError as exc:  # an unknown surface or unreadable height map
             raise RuntimeError(str(exc)) from None
-        cfg = RigConfig(seed=seed)
-        if sim_scale != 1.0:
-            cfg = cfg.scaled(sim_scale)
-        rig = VirtualRig(surface, cfg)
-        return OpenDevice(choice, rig.camera, rig, "the virtual rig")
+        return OpenDevice(choice, src, src.twin, "the virtual rig", projector_sink=src.show_projector)
     try:
         opener = importlib.import_module("app.devices.open")
     except ImportError as exc:
