@@ -73,9 +73,12 @@ def export_rig_recording(rig, path: str | Path, frames: int, *, overwrite: bool 
     """Write ``frames`` frame sets of the virtual rig ``rig`` to ``path`` (``.db3``).
 
     ``before_frame(i)`` is called before frame ``i`` is rendered (e.g. to show a
-    projector image). ``paced`` keeps the recording's capture times at the rig's
-    frame rate (librealsense replays by capture time), so that real-time playback
-    runs at the rig's rate; otherwise frames are written as fast as they render.
+    projector image). librealsense stamps each frame with the time it reached the
+    recorder and real-time playback follows those times. ``paced`` writes frame
+    ``i`` no earlier than ``i / fps`` after the first, so that real-time playback runs
+    at the rig's frame rate where the rig renders faster than that (small scales);
+    a slower rig gives a slower recording (pausing the recorder while rendering
+    does not give regular capture times in librealsense 2.59).
     """
     rs = load_pyrealsense2()
     path = check_output(path, overwrite)
