@@ -99,8 +99,8 @@ class DepthMapSurface:
                               np.nan_to_num(v, nan=-10.0, posinf=-10.0, neginf=-10.0))
 
 
-def intersect_rays(surface: DepthMapSurface, o: np.ndarray, d: np.ndarray, n_march: int = 40,
-                   n_refine: int = 8, tol_mm: float = 0.005, margin_mm: float = 10.0) -> np.ndarray:
+def intersect_rays(surface: DepthMapSurface, o: np.ndarray, d: np.ndarray, n_march: int = 32,
+                   n_refine: int = 6, tol_mm: float = 0.005, margin_mm: float = 10.0) -> np.ndarray:
     """First hits of rays with the surface, in the depth frame.
 
     Args:
@@ -143,10 +143,14 @@ def intersect_rays(surface: DepthMapSurface, o: np.ndarray, d: np.ndarray, n_mar
             P = o + (t[..., None] * (dd[:, None, :] if Z.ndim == 2 else dd))
             return surface.sample(P)
 
-    all_rays = np.arange(n)
     # uniform in 1/Z, near to far
-    Zs = (1.0 / np.linspace(1.0 / z_lo, 1.0 / z_hi, n_march)).astype(np.float32)
-    f = surf_z(all_rays, np.broadcast_to(Zs, (n, n_march))) - Zs[None, :]
+    ws = np.linspace(1.0 / z_lo, 1.0 / z_hi, n_march)
+    Zs = (1.0 / ws).astype(np.float32)
+    if surface.dist is None:
+        w32 = ws.astype(np.float32)[None, :]
+        f = surface.sample_px(Au[:, None] * w32 + Bu[:, None], Av[:, None] * w32 + Bv[:, None]) - Zs[None, :]
+    else:
+        f = surf_z(np.arange(n), np.broadcast_to(Zs, (n, n_march))) - Zs[None, :]
     front = f > 0
     behind = f <= 0
     cross = behind[:, 1:] & front[:, :-1]
@@ -160,17 +164,29 @@ def intersect_rays(surface: DepthMapSurface, o: np.ndarray, d: np.ndarray, n_mar
     fa = f[idx, k[idx]].astype(np.float64)
     fb = f[idx, k[idx] + 1].astype(np.float64)
     side = np.zeros(idx.size, np.int8)
+    if surface.dist is None:
+        Au_i, Bu_i, Av_i, Bv_i = Au[idx], Bu[idx], Av[idx], Bv[idx]
+
+        def surf_z(sel, Z):  # noqa: F811 - the subset's own coefficients, gathered once
+            w = (1.0 / Z).astype(np.float32)
+            if sel is None:
+                return surface.sample_px(Au_i * w + Bu_i, Av_i * w + Bv_i)
+            return surface.sample_px(Au_i[sel] * w + Bu_i[sel], Av_i[sel] * w + Bv_i[sel])
+        sub_all = None
+    else:
+        sub_all = idx
     for _ in range(n_refine):
         denom = fb - fa
         safe = np.abs(denom) > 1e-12
         c = np.where(safe, (a * fb - b * fa) / np.where(safe, denom, 1.0), 0.5 * (a + b))
         c = np.clip(c, a, b)
-        fc = surf_z(idx, c) - c
+        fc = surf_z(sub_all, c) - c
         bad = ~np.isfinite(fc)
         if bad.any():
             # a sample that falls off the valid surface inside the bracket: bisect there
             c[bad] = 0.5 * (a[bad] + b[bad])
-            fc[bad] = surf_z(idx[bad], c[bad]) - c[bad]
+            sel = np.nonzero(bad)[0] if sub_all is None else idx[bad]
+            fc[bad] = surf_z(sel, c[bad]) - c[bad]
             fc = np.where(np.isfinite(fc), fc, -1e-9)
         in_front = fc > 0
         # Illinois: halve the retained end's value when the same end is kept twice
@@ -180,7 +196,7 @@ def intersect_rays(surface: DepthMapSurface, o: np.ndarray, d: np.ndarray, n_mar
         fb_new = np.where(in_front, np.where(side == 1, fb * 0.5, fb), fc)
         side = np.where(in_front, 1, -1).astype(np.int8)
         a, fa, b, fb = a_new, fa_new, b_new, fb_new
-        if np.all(b - a < tol_mm):
+        if np.all((b - a < tol_mm) | (np.abs(fc) < 0.2 * tol_mm)):
             break
     denom = fb - fa
     safe = np.abs(denom) > 1e-12
