@@ -143,3 +143,16 @@ def test_export_refuses_to_overwrite(rig_recording):
         export_rig_recording(make_rig(), rig_recording, 1)
     with pytest.raises(ValueError, match=".db3"):
         export_rig_recording(make_rig(), rig_recording.with_suffix(".mp4"), 1)
+
+
+def test_a_resilient_recording_reports_its_end_and_keeps_the_last_frames(rig_recording):
+    from app.devices.resilient import ENDED, ResilientSource
+
+    src = ResilientSource(lambda: RealSenseSource(bag=rig_recording, real_time=False))
+    try:
+        got = [src.poll(2.0) for _ in range(N_FRAMES + 1)]
+    finally:
+        src.close()
+    assert [r.fresh for r in got] == [True] * N_FRAMES + [False]
+    assert got[-1].status == ENDED and got[-1].frames is got[-2].frames
+    assert src.stats.frames == N_FRAMES and src.stats.disconnects == 0
