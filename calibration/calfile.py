@@ -36,8 +36,8 @@ class Calibration:
 
     Attributes:
         camera: the colour camera.
-        projector: the projector as an inverse camera.
-        T_proj_color: 4x4, colour frame -> projector frame (mm).
+        projector: the projector as an inverse camera (None in a camera-only calibration).
+        T_proj_color: 4x4, colour frame -> projector frame (mm); None with no projector.
         depth: the depth camera (None if unknown).
         T_color_depth: 4x4, depth frame -> colour frame (mm).
         depth_unit_mm: millimetres per raw depth unit.
@@ -48,8 +48,8 @@ class Calibration:
     """
 
     camera: CameraModel
-    projector: CameraModel
-    T_proj_color: np.ndarray
+    projector: CameraModel | None = None
+    T_proj_color: np.ndarray | None = None
     depth: CameraModel | None = None
     T_color_depth: np.ndarray = field(default_factory=lambda: np.eye(4))
     depth_unit_mm: float = 1.0
@@ -61,8 +61,15 @@ class Calibration:
     app_version: str = ""
 
     def __post_init__(self) -> None:
-        self.T_proj_color = np.asarray(self.T_proj_color, dtype=np.float64)
+        if (self.projector is None) != (self.T_proj_color is None):
+            raise ValueError("a calibration has both a projector model and T_proj_color, or neither")
+        if self.T_proj_color is not None:
+            self.T_proj_color = np.asarray(self.T_proj_color, dtype=np.float64)
         self.T_color_depth = np.asarray(self.T_color_depth, dtype=np.float64)
+
+    @property
+    def has_projector(self) -> bool:
+        return self.projector is not None
 
     def to_json(self) -> dict:
         return {
@@ -72,8 +79,8 @@ class Calibration:
             "app_version": self.app_version,
             "device": dict(self.device),
             "camera": self.camera.to_json(),
-            "projector": self.projector.to_json(),
-            "T_proj_color": self.T_proj_color.tolist(),
+            "projector": self.projector.to_json() if self.projector is not None else None,
+            "T_proj_color": self.T_proj_color.tolist() if self.T_proj_color is not None else None,
             "depth": self.depth.to_json() if self.depth is not None else None,
             "T_color_depth": self.T_color_depth.tolist(),
             "depth_unit_mm": self.depth_unit_mm,
@@ -144,9 +151,11 @@ def calibration_from_json(d: Any, path: str | Path = "<memory>") -> Calibration:
     if version > VERSION:
         raise CalibrationFileError(f"{path}: calibration format version {version} is newer than this app "
                                    f"understands (up to {VERSION}); update Omnisurface to read it")
-    for key in ("camera", "projector", "T_proj_color"):
-        if key not in d:
-            _fail(path, key, "missing")
+    if "camera" not in d:
+        _fail(path, "camera", "missing")
+    if (d.get("projector") is None) != (d.get("T_proj_color") is None):
+        _fail(path, "projector" if d.get("projector") is None else "T_proj_color",
+              "missing (a projector model and T_proj_color come together)")
     unit = d.get("depth_unit_mm", 1.0)
     if not (isinstance(unit, (int, float)) and math.isfinite(unit) and unit > 0):
         _fail(path, "depth_unit_mm", f"must be a positive number, got {unit!r}")
@@ -155,8 +164,8 @@ def calibration_from_json(d: Any, path: str | Path = "<memory>") -> Calibration:
         _fail(path, "device", "expected an object")
     return Calibration(
         camera=_camera(path, "camera", d["camera"]),
-        projector=_camera(path, "projector", d["projector"]),
-        T_proj_color=_rigid(path, "T_proj_color", d["T_proj_color"]),
+        projector=_camera(path, "projector", d["projector"]) if d.get("projector") is not None else None,
+        T_proj_color=_rigid(path, "T_proj_color", d["T_proj_color"]) if d.get("T_proj_color") is not None else None,
         depth=_camera(path, "depth", d["depth"]) if d.get("depth") is not None else None,
         T_color_depth=_rigid(path, "T_color_depth", d.get("T_color_depth", np.eye(4).tolist())),
         depth_unit_mm=float(unit),

@@ -200,7 +200,8 @@ def projector_from_depth(points_color_mm: np.ndarray, projector_px: np.ndarray, 
             "fix the projector's intrinsics; use a non-planar scene (a corner, boxes) or a second depth, or lock the "
             "intrinsics and solve only the pose")
     w, h = projector_size
-    K0 = np.array([[1.2 * w, 0, w / 2], [0, 1.2 * w, h], [0, 0, 1]], np.float64)
+    # a projector-like start: throw ratio 1.2, principal point low in the image (OpenCV needs it inside)
+    K0 = np.array([[1.2 * w, 0, (w - 1) / 2], [0, 1.2 * w, 0.95 * (h - 1)], [0, 0, 1]], np.float64)
     flags = cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST
     rms, K, d, rv, tv = cv2.calibrateCamera([P.astype(np.float32)], [q.astype(np.float32).reshape(-1, 1, 2)],
                                             (w, h), K0, np.zeros(5), flags=flags,
