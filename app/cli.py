@@ -43,6 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--scale", type=float, default=1.0)
     b.add_argument("--json", action="store_true", help="print one JSON object")
 
+    from app import cli_calibrate
+    cli_calibrate.register(sub, sim_sub)
     from app import cli_devices
     cli_devices.register(sub)
     from app import cli_surface
@@ -136,6 +138,9 @@ def main(argv: list[str] | None = None) -> int:
         return cmd_sim_render(args)
     if args.command == "sim" and args.sim_command == "bench":
         return cmd_sim_bench(args)
+    if args.command == "calibrate" or (args.command == "sim" and args.sim_command == "calibrate"):
+        from app import cli_calibrate
+        return cli_calibrate.dispatch(args)
     if args.command in ("evaluate", "bench", "demo"):
         from app import cli_surface
         return cli_surface.dispatch(args)
