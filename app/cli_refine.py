@@ -275,7 +275,11 @@ def dispatch(args) -> int:
               "refine_ms": {name: time_refine(mk, frames) for name, mk in methods((w, h), K, with_rs).items()}}
     cg = None
     if Path(data).is_dir():
-        cg = bench_cleargrasp(Path(data), with_librealsense=with_rs)
+        try:
+            cg = bench_cleargrasp(Path(data), with_librealsense=with_rs)
+        except FileNotFoundError as exc:
+            print(f"omnisurface: error: {exc}", file=sys.stderr)
+            return 2
     else:
         print(f"omnisurface: ClearGrasp data not found at {data}; real-frame figures skipped", file=sys.stderr)
     if args.json:

@@ -176,3 +176,24 @@ def test_bad_input_and_parameters_are_explained():
     assert not DepthRefiner().refine(np.zeros((8, 8), np.float32)).any()
     # odd sizes (not multiples of the decimation) keep their shape
     assert DepthRefiner().refine(np.full((37, 51), 500.0)).shape == (37, 51)
+
+
+def test_bench_refine_command(tmp_path, capsys):
+    import json
+
+    from app.cli import main
+
+    args = ["bench-refine", "--surfaces", "plane", "--scale", "0.25", "--frames", "2", "--no-librealsense"]
+    # a data folder without the ClearGrasp files: a clear error, no traceback
+    assert main(args + ["--data", str(tmp_path)]) == 2
+    assert "not found" in capsys.readouterr().err
+    assert main(args + ["--json", "--data", str(tmp_path / "absent")]) == 2
+    assert main(["bench-refine", "--surfaces", "sphere"]) == 2
+    assert "unknown surface" in capsys.readouterr().err
+    from app.cli_refine import bench_rig
+
+    res = bench_rig(("plane",), n=2, scale=0.25, with_librealsense=False)
+    r = res["plane"]
+    assert set(r) >= {"paper", "default", "default_full", "default_no_edges", "input"}
+    assert r["default"]["last"]["rmse_valid_mm"] < r["input"]["rmse_valid_mm"]
+    assert json.dumps(res)
