@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 from PySide6.QtCore import QSettings, QTimer
 from PySide6.QtWidgets import QApplication
@@ -60,6 +61,9 @@ def build_window(opts, app: QApplication, settings: QSettings | None = None) -> 
     if opts.calib:
         cal = load_calibration(opts.calib)  # CalibrationFileError names the file and field
         session.set_calibration(cal, path=opts.calib, dirty=False)
+        from ui.main_window import mark_steps_from_calibration
+
+        mark_steps_from_calibration(session, cal, Path(opts.calib).name)
     if note:
         win.statusBar().showMessage(note, 15000)
         win.devices_page.camera_status.setText(note)
@@ -79,7 +83,13 @@ def run_gui(opts) -> int:
     if opts.live:
         def go_live():
             win.controller.open_projector()
-            win.statusBar().showMessage("--live: the projector window is open; the Live step is not yet available "
-                                        "in this build (it needs app.live)", 0)
-        QTimer.singleShot(0, go_live)
+            win.session.set_current_step("live")
+            if not win.live_page.start():
+                win.statusBar().showMessage(f"--live: {win.live_page.why_not()}", 0)
+
+        def on_connected(_what: str) -> None:  # once, when the camera first connects
+            win.controller.connected.disconnect(on_connected)
+            QTimer.singleShot(0, go_live)
+
+        win.controller.connected.connect(on_connected)
     return app.exec()

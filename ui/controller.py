@@ -150,6 +150,20 @@ class DeviceController(QObject):
             self.device = None
         self.output = ProjectorTee(self.window)
 
+    def pause_preview(self) -> None:
+        """Stop reading the camera (another reader, e.g. the live pipeline, takes over)."""
+        if self.pump is not None:
+            self.pump.stop()
+            self.pump = None
+
+    def resume_preview(self) -> None:
+        if self.pump is None and self.device is not None:
+            dev = self.device
+            in_process_rig = dev.rig is not None and dev.projector_sink is None
+            self.pump = FramePump(dev.source, before_read=self.output.apply_pending if in_process_rig else None)
+            self.pump.failed.connect(self._pump_failed)
+            self.pump.start()
+
     def wait_idle(self, timeout_s: float = 30.0) -> bool:
         """Wait for a pending connect worker (tests and shutdown)."""
         return self._worker is None or self._worker.done.wait(timeout_s)

@@ -21,16 +21,14 @@ STATE_COLOUR = {"todo": "#888888", "active": "#d0a020", "ok": "#30a040", "failed
 
 #: what each later step needs from the core, and what it will do (shown until it lands)
 PENDING = {
-    "camera": (["calibration.camera"], "Camera calibration: live colour view with the detected board corners, "
+    "camera": (["calibration.camera", "calibration.detect", "app.capture"], "Camera calibration: live colour view with the detected board corners, "
                "capture (button or automatic when the board is still and the pose is new), a coverage map, "
                "per-view errors, Calibrate, or the RealSense factory intrinsics."),
-    "projector": (["calibration.procam", "calibration.graycode"],
+    "projector": (["calibration.procam", "calibration.graycode", "app.capture"],
                   "Projector calibration: Gray code per board pose on the projector window (exposure locked), "
                   "the decoded projector-coordinate map, the corners found, camera/projector/stereo RMS."),
-    "area": (["app.area"], "Projection area: project white, detect the footprint, fit the plane, pick the "
+    "area": (["app.surface.area"], "Projection area: project white, detect the footprint, fit the plane, pick the "
              "correction rectangle, cross-check the corners in mm."),
-    "live": (["app.live", "app.warp"], "Live: refined depth, the pre-warped projector frame, content, "
-             "fps and latency, Verify with RMSE in mm."),
 }
 
 
@@ -84,7 +82,11 @@ class MainWindow(QMainWindow):
         self.stack = QStackedWidget()
         self.devices_page = DevicesPage(self.session, self.controller)
         self.devices_page.status_message.connect(lambda m: self.statusBar().showMessage(m, 10000))
-        self.pages = {"devices": self.devices_page}
+        from ui.live_page import LivePage
+
+        self.live_page = LivePage(self.session, self.controller)
+        self.live_page.status_message.connect(lambda m: self.statusBar().showMessage(m, 10000))
+        self.pages = {"devices": self.devices_page, "live": self.live_page}
         for key, title in STEPS:
             if key not in self.pages:
                 self.pages[key] = page = PendingPage(key, title)
@@ -188,6 +190,7 @@ class MainWindow(QMainWindow):
             self.show_error("Cannot open calibration", str(exc))
             return False
         self.session.set_calibration(cal, path=str(path), dirty=False)
+        mark_steps_from_calibration(self.session, cal, Path(path).name)
         self.settings.setValue("calibration_path", str(path))
         self.statusBar().showMessage(f"calibration loaded from {path}", 10000)
         return True
@@ -310,11 +313,21 @@ class MainWindow(QMainWindow):
         if not self._shut_down:
             self._shut_down = True
             self.save_settings()
+            self.live_page.dispose()
             self.devices_page.stop()
             self.controller.shutdown()
             self._unsubscribe()
             self.closing.emit()
         event.accept()
+
+
+def mark_steps_from_calibration(session: Session, cal, source: str) -> None:
+    """A calibration loaded from a file carries the results of steps 2-4: mark those
+    steps done ("from FILE"), so the operator can go straight to Live."""
+    session.set_step("camera", StepStatus("ok", f"camera model from {source}"))
+    session.set_step("projector", StepStatus("ok", f"projector model from {source}"))
+    if cal.projection_area is not None:
+        session.set_step("area", StepStatus("ok", f"projection area from {source}"))
 
 
 def device_from_settings(settings: QSettings) -> DeviceChoice | None:

@@ -123,7 +123,7 @@ def test_step_gates_and_override_warning(qtbot, win):
     s = win.session
     from ui.main_window import PENDING, module_available
 
-    for i, key in enumerate(["camera", "projector", "area", "live"], start=1):
+    for i, key in enumerate(["camera", "projector", "area"], start=1):
         missing = [m for m in PENDING[key][0] if not module_available(m)]
         assert win.sidebar.item(i).text().endswith("not yet available")
         st = win.session.steps[key]
@@ -248,3 +248,48 @@ def test_gui_thread_stalls_while_the_live_preview_runs(qtbot, win):
           f"{fps:.1f} fps, camera read median {np.median(win.controller.pump.read_ms):.1f} ms")
     assert probe.summary()["ticks"] > 100 and fps > 1
     assert probe.percentile_ms(99) < 50, f"GUI thread: 99th percentile lag {probe.percentile_ms(99):.1f} ms"
+
+
+def test_live_runs_the_pipeline_with_a_loaded_calibration(qtbot, win, tmp_path):
+    from app.sim import RigConfig, VirtualRig
+    from app.surface.area import detect_projection_area
+    from app.warp.geometry import invert_T, transform
+    from calibration.calfile import save_calibration
+
+    win.session.update_device(surface="plane")
+    connect(qtbot, win)
+    assert "calibration" in win.live_page.why_not()
+    # the rig's true calibration plus the projection area detected on an identical rig
+    ref = VirtualRig("plane", RigConfig(seed=0).scaled(SCALE))
+    cal = ref.truth.calibration()
+    area = detect_projection_area(ref.camera, ref.projector, cal)
+    cal.projection_area = area.to_json()
+    path = save_calibration(cal, tmp_path / "cal.json")
+    assert win.open_calibration(str(path))
+    for _ in range(4):  # Devices -> ... -> Live: the loaded file passes steps 2-4
+        win.next_button.click()
+    assert win.session.current_step == "live" and win.stack.currentWidget() is win.live_page
+    page = win.live_page
+    assert page.start_button.isEnabled()
+    probe = LagProbe(5)
+    probe.start()
+    assert page.start()
+    assert win.controller.pump is None  # the pipeline is the camera's only reader now
+    qtbot.waitUntil(lambda: page.frames_shown >= 3, timeout=60000)
+    probe.stop()
+    img = page.output._latest
+    rig = win.controller.device.rig
+    w, h = rig.projector.size
+    assert img.shape[:2] == (h, w)
+    # projector pixels whose true landing point is outside the correction area are black
+    uu, vv = np.meshgrid(np.arange(0, w, 3), np.arange(0, h, 3))
+    xy = transform(invert_T(rig.config.T_world_color @ area.T_color_plane),
+                   rig.truth.projector_points(uu.ravel(), vv.ravel()))[:, :2]
+    W, H = area.size_mm
+    out = (xy[:, 0] < -2) | (xy[:, 0] > W + 2) | (xy[:, 1] < -2) | (xy[:, 1] > H + 2)
+    vals = img[vv.ravel(), uu.ravel()].max(axis=-1)
+    assert vals[out].max() == 0 and vals[~out].max() == 255
+    assert "fps" in page.stats.text()
+    print(f"\nGUI lag probe while live runs (rig scale {SCALE}): {probe.summary()}; {page.stats.text()}")
+    page.stop()
+    assert win.controller.pump is not None  # the preview reads the camera again
