@@ -4,7 +4,9 @@ For an 848x480 depth frame and a 1920x1080 projector frame (the virtual rig at f
 resolution, ``wavy``, the area found by the area step with the rig's exact
 calibration), the median per-frame time of refine + warp map + remap, and in the
 same loop the median time of one ``cv2.remap`` of the same frame with precomputed
-fixed-point maps (the floor every pre-warp pays). Resident memory is read at the
+fixed-point maps (the floor every pre-warp pays). The depth frame is cropped (a copy,
+timed as part of refine) to the part the projector's rays can cross between 250 mm
+and 2 m (``--full-depth`` refines all of it). Resident memory is read at the
 start (after warm-up) and at the end of the run. Depth frames cycle through a bank
 of noisy frames rendered once.
 """
@@ -29,7 +31,7 @@ def _rss_mb() -> float:
 
 
 def run_bench(frames: int = 10000, surface: str = "wavy", method: str = "geometric", bank: int = 8,
-              threads: int | None = None, progress=None) -> dict:
+              threads: int | None = None, crop_depth: bool = True, progress=None) -> dict:
     from app.content import Symbol, SymbolScene
     from app.sim import RigConfig, VirtualRig
     from app.surface.area import detect_projection_area
@@ -52,13 +54,18 @@ def run_bench(frames: int = 10000, surface: str = "wavy", method: str = "geometr
                          Symbol("stop", (0.7 * W, 0.5 * H), 0.3 * H, 0, (0, 0, 255))])
     content = np.ascontiguousarray(scene.render(grid))
     warper = make_warper(cal, area, grid, method=method, step=pick_step(cal.projector.size, 24))
-    depth_bank = [rig.render_depth().astype(np.float32) * np.float32(cal.depth_unit_mm) for _ in range(bank)]
+    x0, y0, x1, y1 = warper.depth_roi() if crop_depth else (0, 0, *cal.depth.size)
+    depth_bank = [np.ascontiguousarray((rig.render_depth().astype(np.float32) * np.float32(cal.depth_unit_mm)))
+                  for _ in range(bank)]
     out = None
     floor_out = None
     refiner.reset()
     # warm-up (allocations, caches)
+    def crop(d):
+        return np.ascontiguousarray(d[y0:y1, x0:x1]) if crop_depth else d
+
     for i in range(10):
-        warper.update(refiner.refine(depth_bank[i % bank]))
+        warper.update(refiner.refine(crop(depth_bank[i % bank])), offset=(x0, y0))
         out = warper.apply(content, dst=out)
     m1, m2 = warper.map1.copy(), warper.map2.copy()
     rss0 = _rss_mb()
@@ -70,9 +77,9 @@ def run_bench(frames: int = 10000, surface: str = "wavy", method: str = "geometr
     for i in range(frames):
         d = depth_bank[i % bank]
         t0 = pc()
-        s = refiner.refine(d)
+        s = refiner.refine(crop(d))
         t1 = pc()
-        warper.update(s)
+        warper.update(s, offset=(x0, y0))
         t2 = pc()
         out = warper.apply(content, dst=out)
         t3 = pc()
@@ -103,6 +110,7 @@ def run_bench(frames: int = 10000, surface: str = "wavy", method: str = "geometr
         "method": method,
         "surface": surface,
         "depth_size": list(cal.depth.size),
+        "depth_roi": [x0, y0, x1, y1] if crop_depth else None,
         "projector_size": list(cal.projector.size),
         "content_size": list(grid.size_px),
         "warp_grid_step_px": warper.step,

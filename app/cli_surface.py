@@ -35,6 +35,8 @@ def register(sub) -> None:
     b.add_argument("--method", choices=("geometric", "paper"), default="geometric")
     b.add_argument("--surface", default="wavy")
     b.add_argument("--threads", type=int, default=None, help="OpenCV threads (default: OpenCV's choice)")
+    b.add_argument("--full-depth", action="store_true",
+                   help="refine the whole depth frame, not only the part the projector's rays can cross")
     b.add_argument("--json", action="store_true", help="print one JSON object")
 
     d = sub.add_parser("demo", help="headless demo on the virtual rig: calibrate, area, live, evaluate, pictures")
@@ -140,6 +142,7 @@ def cmd_bench(args) -> int:
     if args.frames < 1:
         return _fail("--frames must be at least 1")
     res = run_bench(frames=args.frames, surface=args.surface, method=args.method, threads=args.threads,
+                    crop_depth=not args.full_depth,
                     progress=lambda m: print(m, file=sys.stderr))
     if args.json:
         print(json.dumps(res))

@@ -22,7 +22,9 @@ frame-to-projector latency (from the moment the frame set was read to the moment
 last good surface and either freezes the output (keeps the last image) or blanks it
 (``on_disconnect``); content changes are still rendered on the held surface.
 ``freeze_surface`` stops updating the surface (the warp stays as it is) while content
-keeps updating.
+keeps updating. Only the part of the depth frame that the projector's rays can cross
+(between 250 mm and 2 m) is refined (``crop_depth``; ``surface_mm`` is that crop,
+``depth_roi`` its place in the frame).
 """
 
 from __future__ import annotations
@@ -54,7 +56,7 @@ class LivePipeline:
 
     def __init__(self, source, projector, cal, content, area=None, refiner=None, method: str = "geometric",
                  view=None, px_per_mm: float = 5.0, step: int | None = None, on_disconnect: str = "freeze",
-                 freeze_surface: bool = False, window: int = 120) -> None:
+                 freeze_surface: bool = False, window: int = 120, crop_depth: bool = True) -> None:
         from app.surface.area import ProjectionArea
 
         if on_disconnect not in ("freeze", "blank"):
@@ -70,6 +72,9 @@ class LivePipeline:
         self.refiner = refiner
         self.warper = make_warper(cal, self.area, self.grid, method=method, view=view,
                                   step=step or pick_step(cal.projector.size, 24))
+        # refine only the part of the depth frame the projector's rays can cross
+        w, h = cal.depth.size
+        self.depth_roi = self.warper.depth_roi() if crop_depth else (0, 0, w, h)
         self.on_disconnect = on_disconnect
         self.freeze_surface = bool(freeze_surface)
         self._content = content
@@ -125,9 +130,13 @@ class LivePipeline:
         t: dict[str, float] = {}
         t0 = time.perf_counter()
         if not self.freeze_surface or self.surface_mm is None:
-            self.surface_mm = self.refiner.refine(frames.depth_mm)
+            x0, y0, x1, y1 = self.depth_roi
+            depth = frames.depth_mm
+            if (x0, y0, x1, y1) != (0, 0, depth.shape[1], depth.shape[0]):
+                depth = np.ascontiguousarray(depth[y0:y1, x0:x1])
+            self.surface_mm = self.refiner.refine(depth)
             t["refine_ms"] = 1000.0 * (time.perf_counter() - t0)
-            self.warper.update(self.surface_mm)
+            self.warper.update(self.surface_mm, offset=(x0, y0))
             t["intersect_ms"] = self.warper.timings.get("intersect_ms", 0.0)
             t["upsample_ms"] = self.warper.timings.get("upsample_ms", 0.0)
         else:

@@ -181,10 +181,47 @@ class GeometricWarper(_MapBase):
         self.ray_o = self.T_depth_proj[:3, 3].copy()
         self.ray_d = d_proj @ self.T_depth_proj[:3, :3].T
 
-    def update(self, surface_mm: np.ndarray) -> None:
-        """Recompute the map for a refined depth frame (h, w) float32 mm."""
+    def depth_roi(self, z_near_mm: float = 250.0, z_far_mm: float = 2000.0, margin_px: int = 16
+                  ) -> tuple[int, int, int, int]:
+        """The part of the depth image that any projector ray can cross between
+        ``z_near_mm`` and ``z_far_mm`` (depth-frame Z), as ``(x0, y0, x1, y1)``
+        (exclusive ends): refining only this crop gives the same warp for every
+        surface in that range (the paper, too, works on "the depth array of this
+        specific area")."""
+        w, h = self.cal.depth.size
+        if self.cal.depth.dist is not None and np.any(self.cal.depth.dist != 0):
+            return 0, 0, w, h
+        ny, nx = len(self.vs), len(self.us)
+        d = self.ray_d.reshape(ny, nx, 3)
+        border = np.concatenate([d[0], d[-1], d[:, 0], d[:, -1]])
+        K = self.cal.depth.K
+        us, vs = [], []
+        o = self.ray_o
+        for Z in np.linspace(z_near_mm, z_far_mm, 8):
+            t = (Z - o[2]) / border[:, 2]
+            P = o + t[:, None] * border
+            us.append(K[0, 0] * P[:, 0] / P[:, 2] + K[0, 1] * P[:, 1] / P[:, 2] + K[0, 2])
+            vs.append(K[1, 1] * P[:, 1] / P[:, 2] + K[1, 2])
+        u, v = np.concatenate(us), np.concatenate(vs)
+        x0 = int(np.clip(np.floor(u.min()) - margin_px, 0, w))
+        x1 = int(np.clip(np.ceil(u.max()) + margin_px + 1, 0, w))
+        y0 = int(np.clip(np.floor(v.min()) - margin_px, 0, h))
+        y1 = int(np.clip(np.ceil(v.max()) + margin_px + 1, 0, h))
+        if x1 - x0 < 2 or y1 - y0 < 2:
+            return 0, 0, w, h
+        return x0, y0, x1, y1
+
+    def update(self, surface_mm: np.ndarray, offset: tuple[int, int] = (0, 0)) -> None:
+        """Recompute the map for a refined depth frame (h, w) float32 mm, or a crop of
+        one whose top-left pixel is ``offset`` (x, y) of the full frame (see
+        :meth:`depth_roi`)."""
         t0 = time.perf_counter()
-        surf = DepthMapSurface(surface_mm, self.cal.depth.K, self.cal.depth.dist)
+        K = self.cal.depth.K
+        if offset != (0, 0):
+            K = K.copy()
+            K[0, 2] -= offset[0]
+            K[1, 2] -= offset[1]
+        surf = DepthMapSurface(surface_mm, K, self.cal.depth.dist)
         P = intersect_rays(surf, self.ray_o, self.ray_d)
         Pp = transform(self.T_plane_depth, P)
         self.coarse_plane = Pp.reshape(len(self.vs), len(self.us), 3)
@@ -256,10 +293,19 @@ class PaperWarper(_MapBase):
         self._query = np.stack([uu.ravel(), vv.ravel()], axis=1)
         self.d_min = self.d_max = float("nan")
 
-    def update(self, surface_mm: np.ndarray) -> None:
+    def depth_roi(self, *args, **kwargs) -> tuple[int, int, int, int]:
+        w, h = self.cal.depth.size
+        return 0, 0, w, h
+
+    def update(self, surface_mm: np.ndarray, offset: tuple[int, int] = (0, 0)) -> None:
         from scipy.interpolate import LinearNDInterpolator
 
         t0 = time.perf_counter()
+        if offset != (0, 0) or surface_mm.shape != (self.cal.depth.size[1], self.cal.depth.size[0]):
+            full = np.zeros((self.cal.depth.size[1], self.cal.depth.size[0]), np.float32)
+            h, w = surface_mm.shape
+            full[offset[1]:offset[1] + h, offset[0]:offset[0] + w] = surface_mm
+            surface_mm = full
         D = np.asarray(surface_mm, np.float64)[self._pix].reshape(-1)[self._inside]
         ok = D > 0
         if ok.sum() < 3:
