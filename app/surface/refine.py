@@ -101,11 +101,17 @@ class DepthRefiner:
                 raise ValueError(f"temporal_frames must be >= 1, got {p['temporal_frames']!r}")
         self.mode = mode
         self.params = p
+        #: the last refined surface on the working grid (``mode="default"``), before
+        #: upsampling: (ceil(h / f), ceil(w / f)) float32 mm, f = ``decimate``; coarse
+        #: pixel (i, j) covers input pixels [f i, f i + f) x [f j, f j + f), its
+        #: centre at input pixel (x, y) = (f j + (f - 1) / 2, f i + (f - 1) / 2)
+        self.coarse_mm: np.ndarray | None = None
         self._state: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # mean, count, age
         self._shape: tuple[int, int] | None = None
 
     def reset(self) -> None:
         """Forget the temporal state (the next frame starts afresh)."""
+        self.coarse_mm = None
         self._state = None
         self._shape = None
 
@@ -161,6 +167,7 @@ class DepthRefiner:
         conf = (count * np.maximum(frac, np.float32(0.25) * (count > 0))).astype(np.float32)
         sig = max(p["sigma_px"] / f, 0.5)
         out = self._normalized_smooth(mean, conf, sig, max(p["guide_sigma_px"] / f, 0.5))
+        self.coarse_mm = out
         if f > 1:
             out = _upsample_edges(out, f, z, np.float32(p["change_mm"]), np.float32(p["change_rel"]),
                                   np.float32(p["step_mm"]))

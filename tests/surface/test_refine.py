@@ -175,7 +175,20 @@ def test_bad_input_and_parameters_are_explained():
     # no valid depth at all: nothing to refine, all invalid
     assert not DepthRefiner().refine(np.zeros((8, 8), np.float32)).any()
     # odd sizes (not multiples of the decimation) keep their shape
-    assert DepthRefiner().refine(np.full((37, 51), 500.0)).shape == (37, 51)
+    r = DepthRefiner()
+    assert r.refine(np.full((37, 51), 500.0)).shape == (37, 51)
+    assert r.coarse_mm.shape == (10, 13)
+
+
+def test_coarse_surface_is_sampled_at_block_centres():
+    truth, z = _tilted_plane(seed=4, sigma=0.0)
+    r = DepthRefiner("default", decimate=4)
+    r.refine(z)
+    # coarse pixel (i, j) is centred at input (x, y) = (4 j + 1.5, 4 i + 1.5): on the
+    # noise-free plane it equals the plane there (up to the 1 mm rounding of z)
+    ii, jj = np.mgrid[0:60, 0:80]
+    expected = 600.0 + 0.15 * (4 * jj + 1.5) - 0.1 * (4 * ii + 1.5)
+    assert np.abs(r.coarse_mm - expected)[2:-2, 2:-2].max() < 0.3
 
 
 def test_bench_refine_command(tmp_path, capsys):
