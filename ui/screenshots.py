@@ -86,11 +86,29 @@ def main(argv: list[str] | None = None) -> int:
         print(path)
 
     for i, (key, _) in enumerate(STEPS):
+        if key == "live":
+            # Live needs a calibration with a projection area; steps 2-4 have no GUI pages yet,
+            # so the picture uses the virtual rig's true calibration and the area detected by
+            # app.surface.area on an identical rig
+            from app.sim import RigConfig, VirtualRig
+            from app.surface.area import detect_projection_area
+            from ui.main_window import mark_steps_from_calibration
+
+            ref = VirtualRig("wavy", RigConfig(seed=0).scaled(args.scale))
+            cal = ref.truth.calibration()
+            cal.projection_area = detect_projection_area(ref.camera, ref.projector, cal).to_json()
+            win.session.set_calibration(cal, dirty=False)
+            mark_steps_from_calibration(win.session, cal, "the virtual rig's truth")
+            win.live_page.start()
+            spin_until(lambda: win.live_page.frames_shown >= 4)
+            win.live_page._pull()
         win.session.set_current_step(key)  # the model, not the sidebar: no gate, nothing overridden
         app.processEvents()
         if key == "devices":
             page.timer.stop()  # freeze the preview for a stable picture
         save(win.grab(), args.out / names[i])
+        if key == "live":
+            win.live_page.stop()
     win.ask_unsaved = lambda: "discard"
     win.close()
     return 0
