@@ -293,3 +293,18 @@ def test_live_runs_the_pipeline_with_a_loaded_calibration(qtbot, win, tmp_path):
     print(f"\nGUI lag probe while live runs (rig scale {SCALE}): {probe.summary()}; {page.stats.text()}")
     page.stop()
     assert win.controller.pump is not None  # the preview reads the camera again
+
+
+def test_without_a_camera_it_starts_on_the_virtual_rig_and_says_so(qtbot, settings, monkeypatch):
+    import ui.app as uiapp
+
+    monkeypatch.setattr(uiapp, "list_realsense", lambda: ([], "no RealSense camera connected"))
+    w = build_window(opts(rig=None, surface=None), QApplication.instance(), settings)
+    qtbot.addWidget(w)
+    assert w.session.device == DeviceChoice("sim", surface="wavy")
+    note = "no RealSense camera connected: starting on the virtual rig"
+    assert w.statusBar().currentMessage() == note and w.devices_page.camera_status.text() == note
+    monkeypatch.setattr(uiapp, "list_realsense", lambda: ([("123", "Intel RealSense D435")], ""))
+    choice, note = uiapp.choose_device(None, None, settings)
+    assert choice == DeviceChoice("realsense", serial="123") and note == ""
+    w.close()
