@@ -85,17 +85,17 @@ class DepthRegistration:
         cv0 = np.ceil(vc - hv - 0.5).astype(np.int32)
         nu = np.maximum(np.floor(uc + hu - 0.5).astype(np.int32) + 1 - cu0, 1)
         nv = np.maximum(np.floor(vc + hv - 0.5).astype(np.int32) + 1 - cv0, 1)
-        zbuf = np.full(W * H + 1, np.inf, np.float32)    # the last cell collects what falls outside
-        dummy = W * H
+        zbuf = np.full(W * H, np.inf, np.float32)
         Zc = np.where(Zc > 0, Zc, np.inf).astype(np.float32)
+        base = cv0 * W + cu0
+        # footprints inside the image (one that crosses its border is left out)
+        inside = np.flatnonzero((cu0 >= 0) & (cv0 >= 0) & (cu0 + nu <= W) & (cv0 + nv <= H))
+        nu, nv, base, Zc = nu[inside], nv[inside], base[inside], Zc[inside]
         for dv in range(int(min(4, nv.max(initial=1)))):
-            vv = cv0 + dv
-            row_ok = (dv < nv) & (vv >= 0) & (vv < H)
             for du in range(int(min(4, nu.max(initial=1)))):
-                uu = cu0 + du
-                m = row_ok & (du < nu) & (uu >= 0) & (uu < W)
-                np.minimum.at(zbuf, np.where(m, vv * W + uu, dummy), Zc)
-        out = zbuf[:dummy]
+                idx = slice(None) if du == 0 and dv == 0 else np.flatnonzero((dv < nv) & (du < nu))
+                np.minimum.at(zbuf, base[idx] + (dv * W + du), Zc[idx])
+        out = zbuf
         out[~np.isfinite(out)] = 0
         return out.reshape(H, W)
 
