@@ -67,6 +67,7 @@ class VirtualRig:
         self._color_geom = None                             # per scene state
         self._depth_geom = None
         self._noise_bank: np.ndarray | None = None
+        self._color_base_geom: dict | None = None               # colour geometry without the board
         self.camera = VirtualCamera(self)
         self.projector = VirtualProjector(self)
         self.truth = GroundTruth(self)
@@ -189,28 +190,69 @@ class VirtualRig:
         self._color_center_t = (t_sub.reshape(-1), shadow_sub.reshape(-1))
         return self._color_center_t
 
-    def _build_color_geometry(self):
+    def _board_rect_sub(self) -> tuple[int, int, int, int] | None:
+        """Sub-sample rectangle (r0, r1, c0, c1) of the colour image that the board can
+        change: where the camera sees it, and where its shadow from the projector can
+        fall on the surface (between the surface's lowest and highest heights). None
+        if that cannot be bounded (a point behind the camera)."""
         cfg = self.config
-        cam, proj, light = cfg.color, cfg.projector, cfg.lighting
+        b = self.board
+        outline = np.array([[x, y, 0.0] for x in b.xlim for y in b.ylim])
+        ow = apply_T(b.T_world_board, outline)
+        c = cfg.T_world_proj[:3, 3]
+        pts = [ow]
+        for z in self.surface.z_range:
+            d = ow - c
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = (z - c[2]) / d[:, 2]
+            if np.any(~np.isfinite(t)) or np.any(t <= 0):
+                return None
+            pts.append(c + t[:, None] * d)
+        P = np.vstack(pts)
+        u, v, front = cfg.color.project(apply_T(invert_T(cfg.T_world_color), P))
+        if not front.all():
+            return None
         s = cfg.supersample
-        w, h = cam.size
-        hs, ws = h * s, w * s
+        w, h = cfg.color.size
+        m = 3  # px: lens blur, interpolation
+        c0, c1 = int(np.clip(np.floor(u.min()) - m, 0, w)), int(np.clip(np.ceil(u.max()) + m + 1, 0, w))
+        r0, r1 = int(np.clip(np.floor(v.min()) - m, 0, h)), int(np.clip(np.ceil(v.max()) + m + 1, 0, h))
+        return r0 * s, r1 * s, c0 * s, c1 * s
+
+    def _color_base(self) -> dict:
+        """Colour geometry of the scene without the board (cached per rig)."""
+        if getattr(self, "_color_base_geom", None) is None:
+            board, self.board = self.board, None
+            try:
+                hs, ws = self._color_rays().shape[:2]
+                base = {"map_u": np.full((hs, ws), -1e5, np.float32), "map_v": np.full((hs, ws), -1e5, np.float32),
+                        "gain": np.zeros((3, hs, ws), np.float32), "albedo": np.zeros((hs, ws, 3), np.float32),
+                        "kind": np.zeros((hs, ws), np.uint8)}
+                self._fill_color_geometry(base, (0, hs, 0, ws))
+                self._color_base_geom = base
+            finally:
+                self.board = board
+        return self._color_base_geom
+
+    def _fill_color_geometry(self, g: dict, rect: tuple[int, int, int, int]) -> None:
+        """Compute the colour geometry of the current scene inside a sub-sample rectangle."""
+        cfg = self.config
+        proj, light = cfg.projector, cfg.lighting
+        R0, R1, C0, C1 = rect
+        cw = C1 - C0
         o = cfg.T_world_color[:3, 3]
-        rays = self._color_rays().reshape(hs, ws, 3)
+        hs, ws = self._color_rays().shape[:2]
+        rays = self._color_rays()
         t_surf, shadow_surf = self._surface_color()
         t_surf, shadow_surf = t_surf.reshape(hs, ws), shadow_surf.reshape(hs, ws)
         T_proj_world = invert_T(cfg.T_world_proj)
         c_proj = cfg.T_world_proj[:3, 3]
-        map_u = np.full((hs, ws), -1e5, np.float32)
-        map_v = np.full((hs, ws), -1e5, np.float32)
-        gain = np.zeros((3, hs, ws), np.float32)     # albedo x projector shading x visibility (planar)
-        albedo_img = np.zeros((hs, ws, 3), np.float32)
-        kind_img = np.zeros((hs, ws), np.uint8)
         pw, ph = proj.size
-        for r0 in range(0, hs, ROWS_PER_CHUNK):
-            r1 = min(hs, r0 + ROWS_PER_CHUNK)
-            d = rays[r0:r1].reshape(-1, 3).astype(np.float64)
-            hits = self._cast(o, d, t_surface=t_surf[r0:r1].reshape(-1))
+        rows = max(1, ROWS_PER_CHUNK * ws // max(cw, 1))
+        for r0 in range(R0, R1, rows):
+            r1 = min(R1, r0 + rows)
+            d = rays[r0:r1, C0:C1].reshape(-1, 3).astype(np.float64)
+            hits = self._cast(o, d, t_surface=t_surf[r0:r1, C0:C1].reshape(-1))
             kind, P, n = hits.kind, hits.P, hits.n
             alb = np.zeros((kind.size, 3), np.float32)
             s_m = kind == 1
@@ -233,16 +275,33 @@ class VirtualRig:
                 # uniform flux per projector pixel: E = E0 * z0^2 * cos_i / (z_proj * distance)
                 factor = light.ref_distance_mm ** 2 * cos_i / (Pp[:, 2] * dist_p)
             # the surface's own shadows (cached) and the board's shadow on the surface
-            lit &= ~((kind == 1) & shadow_surf[r0:r1].reshape(-1))
+            lit &= ~((kind == 1) & shadow_surf[r0:r1, C0:C1].reshape(-1))
             if self.board is not None:
                 idx = np.nonzero(lit & (kind == 1))[0]
                 lit[idx[self._board_blocks(P[idx], c_proj)]] = False
             factor = np.where(lit, factor, 0.0).astype(np.float32)
-            map_u[r0:r1] = np.where(lit, u, -1e5).reshape(r1 - r0, ws)
-            map_v[r0:r1] = np.where(lit, v, -1e5).reshape(r1 - r0, ws)
-            gain[:, r0:r1] = (alb * factor[:, None]).T.reshape(3, r1 - r0, ws)
-            albedo_img[r0:r1] = alb.reshape(r1 - r0, ws, 3)
-            kind_img[r0:r1] = kind.reshape(r1 - r0, ws)
+            shape = (r1 - r0, cw)
+            g["map_u"][r0:r1, C0:C1] = np.where(lit, u, -1e5).reshape(shape)
+            g["map_v"][r0:r1, C0:C1] = np.where(lit, v, -1e5).reshape(shape)
+            g["gain"][:, r0:r1, C0:C1] = (alb * factor[:, None]).T.reshape((3,) + shape)
+            g["albedo"][r0:r1, C0:C1] = alb.reshape(shape + (3,))
+            g["kind"][r0:r1, C0:C1] = kind.reshape(shape)
+
+    def _build_color_geometry(self):
+        cfg = self.config
+        light = cfg.lighting
+        s = cfg.supersample
+        w, h = cfg.color.size
+        hs, ws = h * s, w * s
+        base = self._color_base()
+        if self.board is None:
+            g = base
+        else:
+            # the board changes only a part of the image: recompute that part
+            rect = self._board_rect_sub() or (0, hs, 0, ws)
+            g = {k: v.copy() for k, v in base.items()}
+            self._fill_color_geometry(g, rect)
+        map_u, map_v, gain, albedo_img, kind_img = g["map_u"], g["map_v"], g["gain"], g["albedo"], g["kind"]
         ambient = cv2.resize(self._lens(albedo_img), (w, h), interpolation=cv2.INTER_AREA) * light.ambient
         # per frame, only the part of the image the projector can light is resampled
         lit_any = gain.max(axis=0) > 0

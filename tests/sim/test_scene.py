@@ -208,3 +208,16 @@ def test_grey_and_colour_paths_render_the_same_grey_image(surface):
     assert np.abs(a - b).max() <= 1
     # the wavy wall has one tint (shortcut taken); the floor's planks do not
     assert (rig._color_geom["tint"] is None) == (surface == "floor")
+
+
+def test_a_board_pose_recomputes_only_what_it_changes_and_gets_the_same_frame():
+    spec = "chess:9x6:18"
+    T = make_T(rot_xyz_deg(180 + 25, -15, 10), [-60.0, 20.0, 120.0])
+    rig = VirtualRig("boxes", RigConfig().scaled(SMALL).noise_free())
+    rig.camera.read()                               # board-free geometry cached
+    rig.place_board(spec, T)
+    partial = rig.render_color(np.full(rig.projector.size[::-1], 255, np.uint8))
+    rig._board_rect_sub = lambda: None              # force the full recomputation
+    rig.set_board(rig.board)
+    full = rig.render_color(np.full(rig.projector.size[::-1], 255, np.uint8))
+    np.testing.assert_array_equal(partial, full)
