@@ -8,7 +8,7 @@
 3. run the live pipeline (threaded: reader + worker, stale frames dropped) for a few
    seconds with a symbol scene;
 4. evaluate the accuracy (40 targets, Fig. 7);
-5. write pictures and ``report.json``.
+5. write pictures (``report.json`` says what each shows) and ``report.json``.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 DEMO_FILES = ("calibration.json", "refined_depth.png", "prewarped.png", "camera_uncorrected.png",
-              "camera_corrected.png", "fig7.png", "report.json")
+              "camera_corrected.png", "camera_corrected_eye.png", "fig7.png", "report.json")
 
 
 def demo_scene(size_mm):
@@ -64,10 +64,15 @@ def run_demo(out: Path, surface: str = "wavy", seconds: float = 3.0, scale: floa
             cal_note = "the rig's exact calibration: app.sim_calibrate.simulate_calibration is not available"
         else:
             say("calibrating the virtual rig (board poses, Gray code, solve) ...")
-            res = simulate_calibration("plane", poses=12, seed=0, scale=scale)
-            cal = res[0] if isinstance(res, tuple) else res
-            cal_source = "simulate_calibration"
-            cal_note = "estimated by app.sim_calibrate.simulate_calibration (12 board poses on the plane)"
+            try:
+                res = simulate_calibration("plane", poses=12, seed=0, scale=scale)
+            except (RuntimeError, ValueError) as exc:
+                cal_note = f"the rig's exact calibration: simulate_calibration failed ({exc})"
+                say(cal_note)
+            else:
+                cal = res[0] if isinstance(res, tuple) else res
+                cal_source = "simulate_calibration"
+                cal_note = "estimated by app.sim_calibrate.simulate_calibration (12 board poses on the plane)"
     rig = VirtualRig(surf, cfg)
     if cal is None:
         cal = rig.truth.calibration()
@@ -95,6 +100,16 @@ def run_demo(out: Path, surface: str = "wavy", seconds: float = 3.0, scale: floa
     stats = live.stats()
     corrected = rig.camera.read().color
     depth_img = depth_false_colour(live.surface_mm)
+    # the same scene corrected for an eye at the colour camera (perspective viewing
+    # model): the camera, which looks at the relief from the side, then sees it undistorted
+    from app.warp import GeometricWarper, Perspective, pick_step
+    from app.warp.geometry import invert_T
+    eye = invert_T(area.T_color_plane)[:3, 3]
+    w_eye = GeometricWarper(cal, area, live.grid, view=Perspective(tuple(eye)),
+                            step=pick_step(cal.projector.size, 24))
+    w_eye.update(live.surface_mm, offset=live.depth_roi[:2])
+    rig.projector.show(w_eye.apply(scene.render(live.grid)))
+    corrected_eye = rig.camera.read().color
 
     say("evaluating the accuracy (40 targets) ...")
     ev = evaluate(cal, surf, method="geometric", points=40, seed=0, config=cfg)
@@ -104,6 +119,7 @@ def run_demo(out: Path, surface: str = "wavy", seconds: float = 3.0, scale: floa
     atomic_write_png(out / "prewarped.png", live.last_frame)
     atomic_write_png(out / "camera_uncorrected.png", uncorrected)
     atomic_write_png(out / "camera_corrected.png", corrected)
+    atomic_write_png(out / "camera_corrected_eye.png", corrected_eye)
     atomic_write_png(out / "fig7.png", fig7_plot(ev.targets_mm, ev.landed_mm, ev.size_mm, title=title))
     report = {
         "surface": surf.name,
@@ -114,6 +130,16 @@ def run_demo(out: Path, surface: str = "wavy", seconds: float = 3.0, scale: floa
         "evaluation": s,
         "elapsed_s": round(time.perf_counter() - t0, 1),
         "files": list(DEMO_FILES),
+        "pictures": {
+            "camera_uncorrected.png": "the content stretched over the whole projector image, as an ordinary "
+                                      "projector shows it, seen by the colour camera",
+            "camera_corrected.png": "pre-warped for the default orthographic view (along the plane normal): "
+                                    "the camera, 70 mm to the side, still sees the relief's parallax",
+            "camera_corrected_eye.png": "pre-warped for an eye at the colour camera (perspective viewing model)",
+            "prewarped.png": "the last projector frame of the live pipeline",
+            "refined_depth.png": "the refined depth of the last frame (the crop the projector can reach)",
+            "fig7.png": "the paper's Fig. 7: 40 targets (green) and where they landed (red), mm",
+        },
     }
     atomic_write_json(out / "report.json", _jsonable(report))
     return report

@@ -202,3 +202,24 @@ def test_threaded_run_drops_stale_frames(setup):
         live.start()
         live.start()
     live.stop()
+
+
+def test_demo_command_writes_its_pictures(tmp_path, capsys):
+    import json
+
+    import cv2
+
+    from app.cli import main
+
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--scale", "0.25", "--seconds", "0.5", "--truth-calibration"]) == 0
+    from app.demo import DEMO_FILES
+    for name in DEMO_FILES:
+        assert (out / name).is_file(), name
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["calibration"]["source"] == "truth"
+    assert rep["evaluation"]["n"] == 40 and rep["live"]["frames"] >= 1
+    assert cv2.imread(str(out / "camera_corrected.png")).shape == (180, 320, 3)
+    # refuses to overwrite
+    assert main(["demo", "--out", str(out), "--scale", "0.25", "--truth-calibration"]) == 2
+    assert "overwrite" in capsys.readouterr().err
