@@ -152,7 +152,7 @@ def evaluate(cal, surface, method: str = "geometric", points: int = 40, seed: in
     grid = ContentGrid.for_area(area.size_mm, px_per_mm)
     targets = draw_targets(points, area.size_mm, seed=seed)
     content = dots_content(grid, targets)
-    warper = make_warper(cal, area, grid, method=method, view=view, step=pick_step(cal.projector.size, 8))
+    warper = make_warper(cal, area, grid, method=method, view=view, step=pick_step(cal.projector.size, 24))
     say("refining depth and pre-warping")
     refiner.reset()
     surface_mm = None
@@ -232,7 +232,7 @@ def fig7_plot(targets_mm: np.ndarray, landed_mm: np.ndarray, size_mm: tuple[floa
     ``exaggerate`` scales the error vectors for visibility (1 = true scale; the
     legend says so)."""
     W, H = size_mm
-    ml, mr, mt, mb = 70, 30, 50, 60
+    ml, mr, mt, mb = 70, 30, 70, 60
     cw, ch = int(round(W * px_per_mm)), int(round(H * px_per_mm))
     img = np.full((ch + mt + mb, cw + ml + mr, 3), 255, np.uint8)
 
@@ -252,9 +252,9 @@ def fig7_plot(targets_mm: np.ndarray, landed_mm: np.ndarray, size_mm: tuple[floa
         cv2.putText(img, f"{y:.0f}", (ml - 40, int(a[1]) + 5), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.rectangle(img, (ml, mt), (ml + cw, mt + ch), (0, 0, 0), 1)
     cv2.putText(img, "X (mm)", (ml + cw // 2 - 25, mt + ch + 45), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(img, "Y (mm)", (5, mt - 15), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "Y (mm)", (5, mt - 8), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     if title:
-        cv2.putText(img, title, (ml, 25), font, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, title, (10, 22), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     T = np.asarray(targets_mm)
     L = np.asarray(landed_mm)
     for t, l in zip(T, L):
@@ -270,5 +270,5 @@ def fig7_plot(targets_mm: np.ndarray, landed_mm: np.ndarray, size_mm: tuple[floa
             cv2.circle(img, (int(round(pl[0] * 16)), int(round(pl[1] * 16))), 3 * 16, (0, 0, 220), -1,
                        cv2.LINE_AA, shift=4)
     legend = "green: target, red: projected" + (f" (error x{exaggerate:g})" if exaggerate != 1 else "")
-    cv2.putText(img, legend, (ml + cw - 330, 25), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, legend, (ml, 47), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     return img

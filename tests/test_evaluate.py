@@ -80,10 +80,10 @@ def test_fig7_plot_colours():
     t = np.array([[50.0, 50.0], [300.0, 200.0]])
     l = t + [[3.0, 0.0], [0.0, -3.0]]
     img = fig7_plot(t, l, (400.0, 250.0), px_per_mm=2.0)
-    # target (green) drawn at x = 70 + 2 * 50, y = 50 + 2 * (250 - 50)
-    b, g, r = img[50 + 400, 70 + 100 - 3].astype(int)       # left part of the green disc (radius 5 px)
+    # target (green) drawn at x = 70 + 2 * 50, y = 70 + 2 * (250 - 50)
+    b, g, r = img[70 + 400, 70 + 100 - 3].astype(int)       # left part of the green disc (radius 5 px)
     assert g > 120 and r < 80 and b < 80
-    b, g, r = img[50 + 400, 70 + 106].astype(int)            # the red landed point (3 mm right)
+    b, g, r = img[70 + 400, 70 + 106].astype(int)            # the red landed point (3 mm right)
     assert r > 150 and g < 80
 
 
