@@ -3,12 +3,14 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
 
 from app import __version__
-from conftest import REPO
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def omni(*args):
