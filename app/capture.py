@@ -36,14 +36,19 @@ def capture_sequence(source: FrameSource, projector: ProjectorOutput, images: li
     """Show each image, let it settle (``settle_s`` seconds and/or ``settle_frames``
     frames discarded: real projectors lag), grab one colour frame.
 
-    The camera's auto-exposure is locked for the sequence where the device allows
-    it (``set_auto_exposure``) and restored afterwards, so every pattern is seen at
-    the same exposure. Raises :class:`Cancelled` when ``cancel`` is set.
+    The camera's auto-exposure and auto white balance are locked for the sequence
+    where the device allows it (``set_auto_exposure``, ``set_auto_white_balance``),
+    so every pattern is seen at the same exposure (auto-exposure chasing the
+    patterns is what ruins a Gray code decode); a device that reports its state
+    (``auto_exposure``) gets it back afterwards. Raises :class:`Cancelled` when
+    ``cancel`` is set.
     """
     can_lock = lock_exposure and hasattr(source, "set_auto_exposure")
     was_auto = getattr(source, "auto_exposure", None)
     if can_lock:
         source.set_auto_exposure(False)
+        if hasattr(source, "set_auto_white_balance"):
+            source.set_auto_white_balance(False)
     frames: list[np.ndarray] = []
     try:
         for i, img in enumerate(images):
