@@ -139,3 +139,20 @@ def test_record_realsense_without_a_camera_is_explained(capsys, tmp_path):
     assert main(["record", "--seconds", "1", "--out", str(tmp_path / "x.db3")]) == 2
     assert "no RealSense camera is connected; to record the virtual rig use --rig sim" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
+
+
+def test_devices_warns_about_a_usb2_link(monkeypatch, capsys):
+    from app.devices.realsense import source
+    from app.devices.realsense.source import DeviceInfo
+
+    cam = DeviceInfo(name="Intel RealSense D435", serial="845112070123", firmware="5.16.0.1", usb_type="2.1",
+                     recommended_firmware="5.16.0.1", depth_modes=((640, 480, 30), (480, 270, 30)),
+                     color_modes=((640, 480, 30),))
+    monkeypatch.setattr(source, "list_devices", lambda: [cam])
+    assert main(["devices"]) == 0
+    out = capsys.readouterr().out
+    assert "serial 845112070123" in out and "USB 2.1" in out
+    assert "warning: USB 2 link" in out and "640x480@30" in out and "USB 3 port" in out
+    assert main(["devices", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)["devices"][0]
+    assert d["usb2"] is True and d["depth_modes"][0] == [640, 480, 30]
