@@ -380,8 +380,7 @@ class VirtualRig:
             map_u = np.where(lit, u, -1e5).astype(np.float32).reshape(h, w)
             map_v = np.where(lit, v, -1e5).astype(np.float32).reshape(h, w)
             m1, m2 = cv2.convertMaps(map_u, map_v, cv2.CV_16SC2)
-            self._depth_geom.update({"proj_map1": m1, "proj_map2": m2, "proj_gain": gain.reshape(h, w),
-                                     "proj_uv": (map_u, map_v)})
+            self._depth_geom.update({"proj_map1": m1, "proj_map2": m2, "proj_gain": gain.reshape(h, w)})
         return self._depth_geom
 
     # --- rendering ------------------------------------------------------------------------
