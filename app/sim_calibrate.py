@@ -74,6 +74,21 @@ def board_poses(rig: VirtualRig, spec: BoardSpec, n: int, seed: int = 0, max_tri
     return poses
 
 
+def procam_pose(name: str, det: Detection, dec, spec: BoardSpec) -> ProcamPose:
+    """One board pose's correspondences: the detected corners and their projector
+    coordinates (local homographies over the decoded Gray code, a window of about
+    0.6 board squares), with the decode and homography figures in ``info``."""
+    spacing = np.median(np.linalg.norm(np.diff(det.image_px.reshape(spec.rows, spec.cols, 2), axis=1), axis=2))
+    hw = max(6, int(round(0.6 * spacing)))
+    cp = corners_to_projector(dec, det.image_px, half_window=hw, min_points=max(20, hw * hw // 4))
+    keep = cp.kept
+    return ProcamPose(name, det.object_mm[keep], det.image_px[keep], cp.proj_px[keep], info={
+        "corners_found": int(len(keep)), "corners_dropped": int((~keep).sum()),
+        "homography_residual_px_median": float(np.nanmedian(cp.residual_px)) if keep.any() else None,
+        "decode_valid_of_lit": round(dec.report["valid_of_lit"], 4),
+        "resolved_bits": dec.report["resolved_bits"]})
+
+
 def simulate_calibration(surface="plane", poses: int = 12, seed: int = 0, scale: float = 1.0,
                          board: str = DEFAULT_BOARD, config: RigConfig | None = None, on_progress=None,
                          rig: VirtualRig | None = None, camera_views: int = 12) -> tuple[Calibration, VirtualRig]:
@@ -126,17 +141,7 @@ def simulate_calibration(surface="plane", poses: int = 12, seed: int = 0, scale:
     rig.set_board(None)
     rig.projector.blank()
     cam = calibrate_camera(views, cam_size, name="color")
-    procam_poses = []
-    for name, det, dec in observations:
-        spacing = np.median(np.linalg.norm(np.diff(det.image_px.reshape(spec.rows, spec.cols, 2), axis=1), axis=2))
-        hw = max(6, int(round(0.6 * spacing)))
-        cp = corners_to_projector(dec, det.image_px, half_window=hw, min_points=max(20, hw * hw // 4))
-        keep = cp.kept
-        procam_poses.append(ProcamPose(name, det.object_mm[keep], det.image_px[keep], cp.proj_px[keep], info={
-            "corners_found": int(len(keep)), "corners_dropped": int((~keep).sum()),
-            "homography_residual_px_median": float(np.nanmedian(cp.residual_px)) if keep.any() else None,
-            "decode_valid_of_lit": round(dec.report["valid_of_lit"], 4),
-            "resolved_bits": dec.report["resolved_bits"]}))
+    procam_poses = [procam_pose(name, det, dec, spec) for name, det, dec in observations]
     pc = calibrate_procam(procam_poses, cam_size, prj_size, camera=cam.model)
     src = rig.camera
     calib = Calibration(
