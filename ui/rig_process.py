@@ -40,6 +40,12 @@ def _serve(conn, surface_spec: str, scale: float, seed: int) -> None:  # in the 
             elif cmd == "exposure":
                 rig.camera.set_auto_exposure(*arg)
                 conn.send(("ok", None))
+            elif cmd == "board":  # the virtual board: (spec, T_world_board), or None to take it away
+                if arg is None:
+                    rig.set_board(None)
+                else:
+                    rig.place_board(arg[0], np.asarray(arg[1], np.float64))
+                conn.send(("ok", None))
         except Exception as exc:
             conn.send(("error", f"{type(exc).__name__}: {exc}"))
 
@@ -114,6 +120,12 @@ class RigProcessSource:
 
     def set_auto_exposure(self, enabled: bool, exposure: float | None = None) -> None:
         self._call("exposure", (enabled, exposure))
+
+    def place_board(self, spec, T_world_board: np.ndarray | None) -> None:
+        """Put the virtual calibration board (``BoardSpec`` or its string) at ``T_world_board``
+        in the rendering rig (from the next read on); ``None`` takes it away. There is no
+        hand to hold a board on the virtual rig: the calibration pages place it."""
+        self._call("board", None if T_world_board is None else (str(spec), np.asarray(T_world_board, np.float64)))
 
     def close(self) -> None:
         if self.closed:

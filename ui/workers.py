@@ -162,6 +162,12 @@ class FramePump(QThread):
             self._taken = self._seq
             return self._latest
 
+    def latest(self):
+        """(sequence number, newest frame set) without taking it (several views may watch
+        one pump); (0, None) before the first frame."""
+        with self._lock:
+            return self._seq, self._latest
+
     @property
     def frames_read(self) -> int:
         return self._seq
