@@ -287,6 +287,64 @@ class VirtualRig:
             g["albedo"][r0:r1, C0:C1] = alb.reshape(shape + (3,))
             g["kind"][r0:r1, C0:C1] = kind.reshape(shape)
 
+    def _apply_board(self, g: dict, rect: tuple[int, int, int, int]) -> None:
+        """Change board-free colour geometry ``g`` for the board, inside ``rect``: where a
+        sub-sample ray hits the board first, it sees the board (fully recomputed);
+        where the board hides its surface point from the projector, the point is in
+        shadow; every other sub-sample is unchanged."""
+        cfg = self.config
+        proj, light = cfg.projector, cfg.lighting
+        R0, R1, C0, C1 = rect
+        o = cfg.T_world_color[:3, 3]
+        hs, ws = self._color_rays().shape[:2]
+        rays = self._color_rays()
+        t_surf = self._surface_color()[0].reshape(hs, ws)
+        b = self.board
+        T_proj_world = invert_T(cfg.T_world_proj)
+        c_proj = cfg.T_world_proj[:3, 3]
+        pw, ph = proj.size
+        nb = b.T_world_board[:3, 2]
+        for r0 in range(R0, R1, ROWS_PER_CHUNK):
+            r1 = min(R1, r0 + ROWS_PER_CHUNK)
+            d = rays[r0:r1, C0:C1].reshape(-1, 3).astype(np.float64)
+            ts = t_surf[r0:r1, C0:C1].reshape(-1)
+            tb, bx, by, _ = cast_plane_rect(np.broadcast_to(o, d.shape), d, b.T_world_board, b.xlim, b.ylim)
+            on_board = tb < ts
+            on_surf = np.isfinite(ts) & ~on_board
+            shade = np.zeros(ts.size, bool)
+            if np.any(on_surf):
+                P = o + ts[on_surf, None] * d[on_surf]
+                shade[np.nonzero(on_surf)[0][self._board_blocks(P, c_proj)]] = True
+            sub = (slice(r0, r1), slice(C0, C1))
+            mu, mv, kind = g["map_u"][sub].reshape(-1), g["map_v"][sub].reshape(-1), g["kind"][sub].reshape(-1)
+            gain = g["gain"][(slice(None),) + sub].reshape(3, -1)
+            alb_all = g["albedo"][sub].reshape(-1, 3)
+            mu[shade], mv[shade], gain[:, shade] = -1e5, -1e5, 0.0
+            idx = np.nonzero(on_board)[0]
+            if idx.size:
+                P = o + tb[idx, None] * d[idx]
+                n = np.where((d[idx] @ nb > 0)[:, None], -nb, nb)
+                tu, tv = b.texture_coords(bx[idx], by[idx])
+                alb = _sample(b.texture, tu, tv)
+                Pp = apply_T(T_proj_world, P)
+                u, v, front = proj.project(Pp)
+                to_p = c_proj[None, :] - P
+                dist_p = np.linalg.norm(to_p, axis=1)
+                cos_i = np.einsum("ij,ij->i", n, to_p) / dist_p
+                lit = front & (u > -1.5) & (u < pw + 0.5) & (v > -1.5) & (v < ph + 0.5) & (cos_i > 0)
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    factor = np.where(lit, light.ref_distance_mm ** 2 * cos_i / (Pp[:, 2] * dist_p), 0.0)
+                mu[idx] = np.where(lit, u, -1e5)
+                mv[idx] = np.where(lit, v, -1e5)
+                gain[:, idx] = (alb * factor)[None, :]
+                alb_all[idx] = alb[:, None]
+                kind[idx] = 2
+            g["map_u"][sub] = mu.reshape(r1 - r0, C1 - C0)
+            g["map_v"][sub] = mv.reshape(r1 - r0, C1 - C0)
+            g["kind"][sub] = kind.reshape(r1 - r0, C1 - C0)
+            g["gain"][(slice(None),) + sub] = gain.reshape(3, r1 - r0, C1 - C0)
+            g["albedo"][sub] = alb_all.reshape(r1 - r0, C1 - C0, 3)
+
     def _build_color_geometry(self):
         cfg = self.config
         light = cfg.lighting
@@ -300,7 +358,7 @@ class VirtualRig:
             # the board changes only a part of the image: recompute that part
             rect = self._board_rect_sub() or (0, hs, 0, ws)
             g = {k: v.copy() for k, v in base.items()}
-            self._fill_color_geometry(g, rect)
+            self._apply_board(g, rect)
         map_u, map_v, gain, albedo_img, kind_img = g["map_u"], g["map_v"], g["gain"], g["albedo"], g["kind"]
         ambient = cv2.resize(self._lens(albedo_img), (w, h), interpolation=cv2.INTER_AREA) * light.ambient
         # per frame, only the part of the image the projector can light is resampled

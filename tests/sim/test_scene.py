@@ -217,7 +217,10 @@ def test_a_board_pose_recomputes_only_what_it_changes_and_gets_the_same_frame():
     rig.camera.read()                               # board-free geometry cached
     rig.place_board(spec, T)
     partial = rig.render_color(np.full(rig.projector.size[::-1], 255, np.uint8))
-    rig._board_rect_sub = lambda: None              # force the full recomputation
+    # reference: every sub-sample recomputed from scratch with the board in the scene
+    hs, ws = rig._color_rays().shape[:2]
+    rig._apply_board = lambda g, rect: rig._fill_color_geometry(g, (0, hs, 0, ws))
     rig.set_board(rig.board)
     full = rig.render_color(np.full(rig.projector.size[::-1], 255, np.uint8))
+    assert rig._color_geom["kind"].max() == 2  # the board is in view
     np.testing.assert_array_equal(partial, full)
