@@ -171,6 +171,8 @@ def cmd_demo(args) -> int:
     for n in DEMO_FILES:
         print(args.out / n)
     ev = report["evaluation"]
-    print(f"geometric RMSE {ev['rmse_mm']:.3f} mm, max {ev['max_mm']:.3f} mm over {ev['n']} targets; "
-          f"live {report['live']['fps']:.1f} fps", file=sys.stderr)
+    fps = report["live"]["fps"]
+    if ev["n"]:
+        print(f"geometric RMSE {ev['rmse_mm']:.3f} mm, max {ev['max_mm']:.3f} mm over {ev['n']} targets; live "
+              + (f"{fps:.1f} fps" if fps else f"{report['live']['frames']} frame(s)"), file=sys.stderr)
     return 0

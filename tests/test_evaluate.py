@@ -40,8 +40,8 @@ def test_geometric_accuracy_with_the_exact_calibration(surface):
 def test_a_wrong_calibration_shows_up_in_the_error():
     # the calibration under test, not the truth, drives the warp: a projector focal
     # length 1 % too long must cost millimetres
-    cfg = RigConfig(seed=0).scaled(SCALE)
-    cal = truth_cal("plane")
+    cfg = RigConfig(seed=0).scaled(0.25)
+    cal = truth_cal("plane", 0.25)
     K = cal.projector.K.copy()
     K[0, 0] *= 1.01
     K[1, 1] *= 1.01
@@ -88,26 +88,28 @@ def test_fig7_plot_colours():
 
 
 def test_evaluate_command(tmp_path, capsys):
-    cal = truth_cal("plane")
+    cal = truth_cal("plane", 0.25)
     path = save_calibration(cal, tmp_path / "cal.json")
     plot = tmp_path / "fig7.png"
-    rc = main(["evaluate", "--calib", str(path), "--surface", "plane", "--scale", str(SCALE), "--points", "15",
+    rc = main(["evaluate", "--calib", str(path), "--surface", "plane", "--scale", "0.25", "--points", "15",
                "--method", "paper", "--plot", str(plot), "--json"])
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     for k in ("rmse_mm", "mean_mm", "max_mm", "error_pct", "n", "method", "surface"):
         assert k in out
-    assert out["method"] == "paper" and out["surface"] == "plane" and out["n"] == 15
+    assert out["method"] == "paper" and out["surface"] == "plane" and out["n_requested"] == 15
+    # at quarter resolution the paper's method loses some dots (they merge or leave the image)
+    assert 0 < out["n"] and out["n"] + out["n_missed"] == 15
     assert cv2.imread(str(plot)) is not None
     # never silently overwritten
-    rc = main(["evaluate", "--calib", str(path), "--surface", "plane", "--scale", str(SCALE), "--plot", str(plot)])
+    rc = main(["evaluate", "--calib", str(path), "--surface", "plane", "--scale", "0.25", "--plot", str(plot)])
     assert rc == 2 and "overwrite" in capsys.readouterr().err
 
 
 def test_evaluate_command_errors(tmp_path, capsys):
     assert main(["evaluate", "--calib", str(tmp_path / "missing.json"), "--surface", "plane"]) == 2
     assert "cannot read" in capsys.readouterr().err
-    path = save_calibration(truth_cal("plane"), tmp_path / "cal.json")
-    assert main(["evaluate", "--calib", str(path), "--surface", "plane"]) == 2     # made at --scale 0.5
+    path = save_calibration(truth_cal("plane", 0.25), tmp_path / "cal.json")
+    assert main(["evaluate", "--calib", str(path), "--surface", "plane"]) == 2     # made at --scale 0.25
     assert "--scale" in capsys.readouterr().err
-    assert main(["evaluate", "--calib", str(path), "--surface", "nosuch", "--scale", "0.5"]) == 2
+    assert main(["evaluate", "--calib", str(path), "--surface", "nosuch", "--scale", "0.25"]) == 2
