@@ -245,10 +245,15 @@ class RealSenseSource:
         pipe = rs.pipeline()
         try:
             if self.bag is not None:
-                # pace the playback before it starts: set after start, the first frames play in
-                # real time and the pipeline can drop them
-                cfg.resolve(rs.pipeline_wrapper(pipe)).get_device().as_playback().set_real_time(self.real_time)
+                # pace the playback before it starts (set after start, the first frames play in
+                # real time and the pipeline can drop them), and hold it paused until both
+                # sensors have started (else a first frame read before its sensor starts is lost)
+                pb = cfg.resolve(rs.pipeline_wrapper(pipe)).get_device().as_playback()
+                pb.set_real_time(self.real_time)
+                pb.pause()
             profile = pipe.start(cfg)
+            if self.bag is not None:
+                profile.get_device().as_playback().resume()
         except RuntimeError as exc:
             what = f"recording {self.bag}" if self.bag is not None else "the camera"
             raise ValueError(f"librealsense could not start {what}: {exc}") from None
