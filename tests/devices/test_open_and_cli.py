@@ -13,6 +13,7 @@ from app.devices.open import RigSpec, calibration_device_warning, open_rig
 from app.devices.realsense import RealSenseUnavailable
 from app.devices.realsense.source import NoDevice, list_devices
 from app.devices.base import DeviceIdentity
+from rs_rig import rig_recording  # noqa: F401 (fixture)
 
 CAMERA_CONNECTED = bool(list_devices())
 no_camera = pytest.mark.skipif(CAMERA_CONNECTED, reason="a RealSense camera is connected")

@@ -9,7 +9,8 @@ import pytest
 from app.devices import DeviceDisconnected, FrameSource
 from app.devices.realsense.record import export_rig_recording
 from app.devices.realsense.source import RealSenseSource, RecordingEnded
-from conftest import N_FRAMES, T_COLOR_DEPTH, expected_frames, make_rig, surface_residual_mm
+from rs_rig import (N_FRAMES, T_COLOR_DEPTH, expected_frames, make_rig, rig_recording,  # noqa: F401 (fixtures)
+                    rig_recording_01mm, surface_residual_mm)
 
 
 def test_playback_yields_the_rigs_depth_colour_and_frame_numbers(rig_recording):

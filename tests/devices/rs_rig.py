@@ -1,4 +1,6 @@
-"""Recordings of the virtual rig made through librealsense (generated per test session)."""
+"""Helpers for the device tests: small virtual rigs and their expected frames
+(a plain module, not a conftest, so that it shadows no other folder's conftest; the
+test modules import the fixtures they use)."""
 
 import numpy as np
 import pytest
@@ -27,6 +29,7 @@ def expected_frames(n=N_FRAMES, **kw):
 
 @pytest.fixture(scope="session")
 def rig_recording(tmp_path_factory):
+    """A recording of ``make_rig()``'s first ``N_FRAMES`` frame sets, made through librealsense."""
     from app.devices.realsense.record import export_rig_recording
 
     path = tmp_path_factory.mktemp("rec") / "rig.db3"
@@ -36,6 +39,7 @@ def rig_recording(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def rig_recording_01mm(tmp_path_factory):
+    """Two noise-free frame sets in depth units of 0.1 mm."""
     from app.devices.realsense.record import export_rig_recording
 
     path = tmp_path_factory.mktemp("rec01") / "rig_01mm.db3"
