@@ -20,7 +20,9 @@ Which plane frame: the estimated one, ``T_color_plane``, is defined from camera
 measurements, so it is placed in the rig's world through the TRUE colour-camera
 pose, ``T_world_plane = T_world_color @ T_color_plane``. Errors are measured in
 that plane, orthographically (x, y; the normal component is dropped), as the
-paper does in its Fig. 7.
+paper does in its Fig. 7. With a perspective viewing model (``view``) the landing
+point is instead taken where the eye sees it on the plane (the line from the eye
+through it meets z = 0), which is what that model promises.
 
 Error percentage: the paper gives 0.40 % for a 3.13 mm mean / 3.34 mm RMSE error but
 does not say relative to what (its figures imply a reference of about 800 mm). We
@@ -170,7 +172,9 @@ def evaluate(cal, surface, method: str = "geometric", points: int = 40, seed: in
     if found.any():
         Pw = rig.truth.projector_points(uv[found, 0], uv[found, 1])
         Pp = transform(invert_T(T_world_plane), Pw)
-        landed[found] = Pp[:, :2]
+        # where the viewer sees the landing point on the plane: straight down the normal
+        # (orthographic, the paper's measure) or along the line from the eye
+        landed[found] = Pp[:, :2] if view is None else view.to_plane(Pp)
         dist[found] = np.linalg.norm(Pw - rig.config.T_world_proj[:3, 3], axis=1)
     err = np.linalg.norm(landed - targets, axis=1)
     ok = np.isfinite(err)
@@ -192,6 +196,7 @@ def evaluate(cal, surface, method: str = "geometric", points: int = 40, seed: in
         "n_requested": int(points),
         "n_missed": int(points - n_ok),
         "method": method,
+        "view": "orthographic" if view is None else {"perspective_eye_mm": list(view.eye_mm)},
         "surface": rig.surface.name,
         "seed": int(seed),
         "correction_area_mm": [W, H],

@@ -37,6 +37,18 @@ def test_geometric_accuracy_with_the_exact_calibration(surface):
     assert np.isclose(s["error_pct"], 100 * s["rmse_mm"] / np.hypot(W, H))
 
 
+def test_perspective_view_is_accurate_for_its_eye():
+    # pre-warped for an eye at (150, 100, 600) mm in the plane frame, measured where that
+    # eye sees each landing point on the plane
+    from app.warp import Perspective
+
+    cfg = RigConfig(seed=0).scaled(SCALE)
+    s = evaluate(truth_cal("wavy"), "wavy", points=20, seed=2, config=cfg,
+                 view=Perspective((150.0, 100.0, 600.0))).summary
+    assert s["n"] == 20 and s["rmse_mm"] <= 1.0 and s["max_mm"] <= 2.5
+    assert s["view"] == {"perspective_eye_mm": [150.0, 100.0, 600.0]}
+
+
 def test_a_wrong_calibration_shows_up_in_the_error():
     # the calibration under test, not the truth, drives the warp: a projector focal
     # length 1 % too long must cost millimetres
