@@ -40,8 +40,10 @@ def test_largest_rectangle_avoids_a_hole_and_fails_on_empty():
     m = np.ones((60, 60), bool)
     m[28:32, 28:32] = False            # a hole in the middle
     x, y, w, h = largest_rectangle(m, 1.0)
-    assert m[y:y + h, x:x + w].all() and w == h == 32 - 4 or m[y:y + h, x:x + w].all()
-    assert w == h == 32 - 4 or w == h == 28
+    assert m[y:y + h, x:x + w].all()
+    # a square must end above row 28, start below row 31, or likewise in columns: 28
+    assert w == h == 28
+    assert not any(m[yy:yy + 29, xx:xx + 29].all() for yy in range(32) for xx in range(32))
     with pytest.raises(AreaDetectionError):
         largest_rectangle(np.zeros((10, 10), bool), 1.0)
     with pytest.raises(ValueError, match="aspect"):

@@ -1,6 +1,5 @@
 """Content rendering: positions in mm, anti-aliasing, symbols from assets/."""
 
-import cv2
 import numpy as np
 import pytest
 
@@ -116,4 +115,3 @@ def test_content_from_json():
         content_from_json({"type": "video"})
     with pytest.raises(ValueError, match="colour"):
         Symbol("stop", (0, 0), 10, 0, (300, 0, 0))
-    _ = cv2
