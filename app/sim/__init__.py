@@ -12,10 +12,11 @@ from app.sim.board import SimBoard
 from app.sim.config import CameraNoise, DepthNoise, Lighting, RigConfig
 from app.sim.optics import SimCamera
 from app.sim.rig import GroundTruth, VirtualCamera, VirtualProjector, VirtualRig
-from app.sim.surfaces import BUILTIN_NAMES, Surface, builtin, from_callable, from_heightmap, load_surface
+from app.sim.surfaces import (BUILTIN_NAMES, Surface, albedo_from_image, builtin, from_callable, from_heightmap,
+                              load_surface)
 
 __all__ = [
-    "BUILTIN_NAMES", "CameraNoise", "DepthNoise", "GroundTruth", "Lighting", "RigConfig", "SimBoard", "SimCamera",
+    "BUILTIN_NAMES", "albedo_from_image", "CameraNoise", "DepthNoise", "GroundTruth", "Lighting", "RigConfig", "SimBoard", "SimCamera",
     "Surface", "VirtualCamera", "VirtualProjector", "VirtualRig", "builtin", "from_callable", "from_heightmap",
     "load_surface",
 ]

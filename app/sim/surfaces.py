@@ -204,6 +204,40 @@ def from_heightmap(heights: np.ndarray, spacing_mm: float, name: str = "heightma
                    step_mm=min(0.5, spacing_mm / 2))
 
 
+def albedo_from_image(image: np.ndarray, spacing_mm: float, outside=(0.8, 0.8, 0.8)) -> AlbedoFn:
+    """An albedo map from an image (grey (H, W) or BGR (H, W, 3), uint8 or float in
+    [0, 1]) laid on the base plane like a height map: rows along y, columns along x,
+    ``spacing_mm`` per pixel, centred on the footprint; bilinear; ``outside`` beyond
+    its edge. 8-bit values are taken as sRGB-like (gamma 2.2) and linearized."""
+    img = np.asarray(image)
+    if img.ndim == 2:
+        img = np.repeat(img[:, :, None], 3, axis=2)
+    if img.ndim != 3 or img.shape[2] != 3 or min(img.shape[:2]) < 2:
+        raise ValueError(f"albedo image must be (H, W) or (H, W, 3), got shape {img.shape}")
+    if not spacing_mm > 0:
+        raise ValueError(f"albedo image spacing must be positive, got {spacing_mm}")
+    lin = (img.astype(np.float64) / 255.0) ** 2.2 if img.dtype == np.uint8 else img.astype(np.float64)
+    if not np.all(np.isfinite(lin)) or lin.min() < 0 or lin.max() > 1:
+        raise ValueError("albedo values must lie in [0, 1]")
+    rows, cols = lin.shape[:2]
+    x0 = -(cols - 1) / 2 * spacing_mm
+    y0 = -(rows - 1) / 2 * spacing_mm
+    out_c = np.asarray(outside, dtype=np.float32)
+
+    def albedo(x, y):
+        fx = (np.asarray(x, dtype=np.float64) - x0) / spacing_mm
+        fy = (np.asarray(y, dtype=np.float64) - y0) / spacing_mm
+        inside = (fx >= 0) & (fx <= cols - 1) & (fy >= 0) & (fy <= rows - 1)
+        fxc, fyc = np.clip(fx, 0, cols - 1 - 1e-9), np.clip(fy, 0, rows - 1 - 1e-9)
+        i, j = np.floor(fyc).astype(np.intp), np.floor(fxc).astype(np.intp)
+        ty, tx = (fyc - i)[..., None], (fxc - j)[..., None]
+        a = (lin[i, j] * (1 - tx) * (1 - ty) + lin[i, j + 1] * tx * (1 - ty)
+             + lin[i + 1, j] * (1 - tx) * ty + lin[i + 1, j + 1] * tx * ty)
+        return np.where(inside[..., None], a, out_c).astype(np.float32)
+
+    return albedo
+
+
 def load_surface(spec: str, spacing_mm: float | None = None) -> Surface:
     """A built-in name, or a ``.npy`` height-map file (needs ``spacing_mm``)."""
     if spec in BUILTIN_NAMES:

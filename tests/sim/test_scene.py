@@ -224,3 +224,24 @@ def test_a_board_pose_recomputes_only_what_it_changes_and_gets_the_same_frame():
     full = rig.render_color(np.full(rig.projector.size[::-1], 255, np.uint8))
     assert rig._color_geom["kind"].max() == 2  # the board is in view
     np.testing.assert_array_equal(partial, full)
+
+
+def test_an_albedo_image_paints_the_surface():
+    from app.sim import albedo_from_image
+
+    img = np.zeros((200, 300, 3), np.uint8)
+    img[:, :150] = (255, 255, 255)   # left half white (x < 0), right half black, 2 mm per pixel
+    a = albedo_from_image(img, 2.0, outside=(0.5, 0.5, 0.5))
+    vals = a(np.array([-100.0, 100.0, 400.0]), np.array([0.0, 0.0, 0.0]))
+    np.testing.assert_allclose(vals, [[1, 1, 1], [0, 0, 0], [0.5, 0.5, 0.5]], atol=1e-6)
+    surf = builtin("plane")
+    surf.albedo = a
+    rig = VirtualRig(surf, RigConfig().scaled(SMALL).noise_free())
+    pw, ph = rig.projector.size
+    frame = rig.render_color(np.full((ph, pw), 255, np.uint8)).astype(float)
+    # the camera sees the white half of the footprint bright and the black half dark
+    u = rig.truth.color_pixels(np.array([[-60.0, 0, 0], [60.0, 0, 0]]))
+    (ul, vl), (ur, vr) = np.round(u).astype(int)
+    assert frame[vl, ul].mean() > 150 and frame[vr, ur].mean() < 20
+    with pytest.raises(ValueError, match="albedo image must be"):
+        albedo_from_image(np.zeros((4,), np.uint8), 1.0)
