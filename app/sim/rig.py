@@ -68,6 +68,7 @@ class VirtualRig:
         self._depth_geom = None
         self._noise_bank: np.ndarray | None = None
         self._color_base_geom: dict | None = None               # colour geometry without the board
+        self._depth_surface_cache: dict | None = None           # depth rays' surface hits and shadows
         self.camera = VirtualCamera(self)
         self.projector = VirtualProjector(self)
         self.truth = GroundTruth(self)
@@ -119,18 +120,6 @@ class VirtualRig:
         dist = np.linalg.norm(v, axis=1)
         t_b, *_ = cast_plane_rect(P, v / dist[:, None], self.board.T_world_board, self.board.xlim, self.board.ylim)
         return t_b < dist
-
-    def _blocked(self, P: np.ndarray, kind: np.ndarray, target: np.ndarray) -> np.ndarray:
-        """True where the segment from scene points ``P`` to ``target`` is blocked by
-        the surface (for surface points) or the board (for surface points: the board
-        is in front of the surface)."""
-        blocked = np.zeros(P.shape[0], dtype=bool)
-        s = kind == 1
-        if np.any(s):
-            blocked[s] = segment_blocked(self.surface, P[s], target)
-            if self.board is not None:
-                blocked[s] |= self._board_blocks(P[s], target)
-        return blocked
 
     # --- colour geometry (cached per scene state) ---------------------------------------
     def _color_rays(self) -> np.ndarray:
@@ -385,15 +374,46 @@ class VirtualRig:
         return self._color_geom
 
     # --- depth geometry (cached per scene state) ----------------------------------------
+    def _depth_surface(self) -> dict:
+        """Depth rays and their surface-only hits (cached per rig); shadows of the
+        surface itself towards each device are filled in on first use."""
+        if getattr(self, "_depth_surface_cache", None) is None:
+            cfg = self.config
+            w, h = cfg.depth.size
+            T = cfg.T_world_depth
+            uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+            d = cfg.depth.rays(uu, vv).reshape(-1, 3) @ T[:3, :3].T
+            t = cast_surface(self.surface, T[:3, 3], d)
+            self._depth_surface_cache = {"d": d, "t": t, "P": T[:3, 3] + np.where(np.isfinite(t), t, 0.0)[:, None] * d,
+                                         "shadow": {}}
+        return self._depth_surface_cache
+
+    def _depth_blocked(self, idx: np.ndarray, P: np.ndarray, kind: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """:meth:`_blocked` for depth pixels ``idx``: the surface's own shadow towards
+        ``target`` comes from a per-rig cache (surface hits do not move with the board)."""
+        cache = self._depth_surface()
+        key = tuple(np.round(target, 9))
+        if key not in cache["shadow"]:
+            hit = np.isfinite(cache["t"])
+            sh = np.zeros(hit.size, bool)
+            sh[hit] = segment_blocked(self.surface, cache["P"][hit], target)
+            cache["shadow"][key] = sh
+        blocked = np.zeros(idx.size, dtype=bool)
+        s = kind == 1
+        blocked[s] = cache["shadow"][key][idx[s]]
+        if self.board is not None and np.any(s):
+            blocked[s] |= self._board_blocks(P[s], target)
+        return blocked
+
     def _build_depth_geometry(self):
         cfg = self.config
         cam = cfg.depth
         w, h = cam.size
         T = cfg.T_world_depth
         o = T[:3, 3]
-        uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-        d = cam.rays(uu, vv).reshape(-1, 3) @ T[:3, :3].T
-        hits = self._cast(o, d)
+        surf = self._depth_surface()
+        d = surf["d"]
+        hits = self._cast(o, d, t_surface=surf["t"])
         P_depth = apply_T(invert_T(T), np.where(hits.kind[:, None] > 0, hits.P, 0.0))
         z = np.where(hits.kind > 0, P_depth[:, 2], 0.0)
         valid = hits.kind > 0
@@ -405,7 +425,7 @@ class VirtualRig:
         for x_mm in (cfg.baseline_mm, cfg.emitter_x_mm):
             c = apply_T(T, np.array([x_mm, 0.0, 0.0]))
             idx = np.nonzero(valid)[0]
-            valid[idx[self._blocked(hits.P[idx], hits.kind[idx], c)]] = False
+            valid[idx[self._depth_blocked(idx, hits.P[idx], hits.kind[idx], c)]] = False
         self._depth_geom = {"z": z.reshape(h, w).astype(np.float32), "valid": valid.reshape(h, w),
                             "hit": (hits.kind > 0).reshape(h, w)}
         if nz.projector_light:
@@ -423,7 +443,7 @@ class VirtualRig:
             cos_i = np.einsum("ij,ij->i", hits.n, to_p) / np.where(valid, dist_p, 1.0)
             lit = valid & front & (u > -0.5) & (u < pw - 0.5) & (v > -0.5) & (v < ph - 0.5) & (cos_i > 0)
             idx = np.nonzero(lit)[0]
-            lit[idx[self._blocked(hits.P[idx], hits.kind[idx], c_proj)]] = False
+            lit[idx[self._depth_blocked(idx, hits.P[idx], hits.kind[idx], c_proj)]] = False
             albedo = np.zeros(lit.size, np.float32)
             on_s = lit & (hits.kind == 1)
             if np.any(on_s):
