@@ -93,7 +93,7 @@ def run_bench(frames: int = 10000, surface: str = "wavy", method: str = "geometr
         stage["upsample_ms"][i] = warper.timings.get("upsample_ms", 0.0)
         stage["remap_ms"][i] = 1000 * (t3 - t2)
         if progress and frames >= 1000 and (i + 1) % 1000 == 0:
-            say(f"  {i + 1} frames, median {np.median(frame_ms[:i + 1]):.2f} ms")
+            say(f"  {i + 1} frames, median {np.median(frame_ms[:i + 1]):.2f} ms, RSS {_rss_mb():.1f} MB")
     rss1 = _rss_mb()
     f = float(np.median(frame_ms))
     fl = float(np.median(floor_ms))
