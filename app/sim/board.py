@@ -38,7 +38,15 @@ class SimBoard:
         else:
             self.xlim = (-m, s.cols * sq + m)
             self.ylim = (-m, s.rows * sq + m)
-        self.texture = self._texture()
+        self._tex: np.ndarray | None = None
+
+    @property
+    def texture(self) -> np.ndarray:
+        """The albedo texture, built on first use (a pose search makes hundreds of boards
+        it never renders)."""
+        if self._tex is None:
+            self._tex = self._texture()
+        return self._tex
 
     # --- geometry -------------------------------------------------------------------
     def corners_board(self) -> np.ndarray:
