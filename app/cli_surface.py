@@ -44,8 +44,11 @@ def register(sub) -> None:
     d.add_argument("--surface", default="wavy")
     d.add_argument("--seconds", type=float, default=3.0, help="how long the live pipeline runs (default 3)")
     d.add_argument("--scale", type=float, default=1.0, help="resolution factor of the virtual rig (default 1)")
-    d.add_argument("--truth-calibration", action="store_true",
-                   help="use the rig's exact calibration instead of calibrating it")
+    dsrc = d.add_mutually_exclusive_group()
+    dsrc.add_argument("--truth-calibration", action="store_true",
+                      help="use the rig's exact calibration instead of calibrating it")
+    dsrc.add_argument("--calib", type=Path, default=None, metavar="FILE.json",
+                      help="use this calibration (e.g. from omnisurface sim calibrate) instead of calibrating")
     d.add_argument("--overwrite", action="store_true", help="replace files already in DIR")
 
 
@@ -162,9 +165,17 @@ def cmd_demo(args) -> int:
         return _fail(str(exc))
     if args.seconds <= 0:
         return _fail("--seconds must be positive")
+    cal = None
+    if args.calib is not None:
+        from calibration.calfile import CalibrationFileError, load_calibration
+        try:
+            cal = load_calibration(args.calib)
+        except CalibrationFileError as exc:
+            return _fail(str(exc))
     try:
         report = run_demo(args.out, surface=args.surface, seconds=args.seconds, scale=args.scale,
-                          truth_calibration=args.truth_calibration,
+                          truth_calibration=args.truth_calibration, calibration=cal,
+                          calibration_path=str(args.calib) if args.calib else None,
                           progress=lambda m: print(m, file=sys.stderr))
     except (ValueError, RuntimeError) as exc:
         return _fail(str(exc))

@@ -1,8 +1,8 @@
 """``omnisurface demo --out DIR``: the app's main job, headless, on the virtual rig.
 
 1. calibrate the rig (``app.sim_calibrate.simulate_calibration``: board poses, Gray
-   code, solve; ``--truth-calibration`` or its absence falls back to the rig's exact
-   calibration, and the report says which was used);
+   code, solve), or use ``--calib FILE.json``; ``--truth-calibration`` (or a failed
+   calibration) uses the rig's exact calibration, and the report says which was used;
 2. detect the projection area on ``wavy`` (or ``--surface``) and store it in the
    calibration (``calibration.json``);
 3. run the live pipeline (threaded: reader + worker, stale frames dropped) for a few
@@ -37,7 +37,8 @@ def demo_scene(size_mm):
 
 
 def run_demo(out: Path, surface: str = "wavy", seconds: float = 3.0, scale: float = 1.0,
-             truth_calibration: bool = False, progress=None) -> dict:
+             truth_calibration: bool = False, calibration=None, calibration_path: str | None = None,
+             progress=None) -> dict:
     from app.evaluate import evaluate, fig7_plot
     from app.io import atomic_write_json, atomic_write_png
     from app.live import LivePipeline
@@ -57,7 +58,15 @@ def run_demo(out: Path, surface: str = "wavy", seconds: float = 3.0, scale: floa
     cal = None
     cal_source = "truth"
     cal_note = "the rig's exact calibration (--truth-calibration)"
-    if not truth_calibration:
+    if calibration is not None:
+        cal = calibration
+        cal_source = "file"
+        cal_note = f"loaded from {calibration_path or 'the caller'}"
+        if tuple(cal.projector.size) != tuple(cfg.projector.size):
+            raise ValueError(f"the calibration's projector is {cal.projector.size[0]}x{cal.projector.size[1]} px, "
+                             f"the virtual rig's at scale {scale:g} is {cfg.projector.size[0]}x"
+                             f"{cfg.projector.size[1]} px")
+    elif not truth_calibration:
         try:
             from app.sim_calibrate import simulate_calibration
         except ImportError:
