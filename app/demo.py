@@ -102,7 +102,10 @@ def run_demo(out: Path, surface: str = "wavy", seconds: float = 3.0, scale: floa
     say(f"running the live pipeline for {seconds:g} s ...")
     live = LivePipeline(rig.camera, rig.projector, cal, scene, area=area, refiner=refiner)
     live.start()
-    time.sleep(seconds)
+    t_live = time.perf_counter()
+    # at least a few frames, even where the rig's rendering is slow (a busy machine)
+    while time.perf_counter() - t_live < seconds or (live.frames < 5 and time.perf_counter() - t_live < 60):
+        time.sleep(0.05)
     live.stop()
     if live.frames == 0:            # a very slow machine: at least one synchronous frame
         live.step()

@@ -103,9 +103,11 @@ def _composite(img: np.ndarray, mask: np.ndarray, x0: int, y0: int, color) -> No
     xa, ya, xb, yb = max(0, x0), max(0, y0), min(W, x0 + w), min(H, y0 + h)
     if xa >= xb or ya >= yb:
         return
-    m = mask[ya - y0:yb - y0, xa - x0:xb - x0, None]
-    roi = img[ya:yb, xa:xb].astype(np.float32)
-    img[ya:yb, xa:xb] = (roi * (1 - m) + np.asarray(color, np.float32) * m + 0.5).astype(np.uint8)
+    m = mask[ya - y0:yb - y0, xa - x0:xb - x0]
+    roi = img[ya:yb, xa:xb]
+    on = m > 0                      # shapes cover little of their box (a frame, text): blend only there
+    a = m[on][:, None]
+    roi[on] = (roi[on].astype(np.float32) * (1 - a) + np.asarray(color, np.float32) * a + 0.5).astype(np.uint8)
 
 
 def _draw_layers(img, grid, layers, center_mm, wh_mm, rot_deg, color) -> None:
@@ -122,11 +124,17 @@ def _draw_layers(img, grid, layers, center_mm, wh_mm, rot_deg, color) -> None:
     w, h = x1 - x0, y1 - y0
     if w <= 0 or h <= 0 or w * h > 64e6:
         return
-    m = np.zeros((h * SS, w * SS), np.uint8)
+    # 4x4 supersampling; large shapes (a frame around the whole area would otherwise
+    # rasterise tens of megapixels) use OpenCV's anti-aliased fill instead
+    ss = SS if w * h <= 1_000_000 else 1
+    line = cv2.LINE_8 if ss > 1 else cv2.LINE_AA
+    m = np.zeros((h * ss, w * ss), np.uint8)
     for op, p in polys:
-        q = ((p - [x0, y0]) + 0.5) * SS - 0.5
-        cv2.fillPoly(m, [np.round(q * 16).astype(np.int32)], 255 if op == "fill" else 0, cv2.LINE_8, shift=4)
-    mask = cv2.resize(m, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+        q = ((p - [x0, y0]) + 0.5) * ss - 0.5
+        cv2.fillPoly(m, [np.round(q * 16).astype(np.int32)], 255 if op == "fill" else 0, line, shift=4)
+    if ss > 1:
+        m = cv2.resize(m, (w, h), interpolation=cv2.INTER_AREA)
+    mask = m.astype(np.float32) / 255.0
     _composite(img, mask, x0, y0, color)
 
 
