@@ -57,8 +57,12 @@ class LiveOutput:
 
 class LivePage(QWidget):
     status_message = Signal(str)
+    verify_finished = Signal()
 
     def __init__(self, session: Session, controller: DeviceController, parent=None) -> None:
+        from ui.calibration_pages import adopt_new_toplevels, toplevel_ids
+
+        before = toplevel_ids()
         super().__init__(parent)
         self.session = session
         self.controller = controller
@@ -73,6 +77,18 @@ class LivePage(QWidget):
         self.freeze = QCheckBox("Freeze surface")
         self.method = QComboBox()
         self.method.addItems(["geometric", "paper"])
+        self.verify_button = QPushButton("Verify")
+        self.verify_button.setToolTip("accuracy: project dots, find where they land (virtual rig: its ground truth), "
+                                      "RMSE / mean / max in mm")
+        self.verify_label = QLabel()
+        self.verify_label.setWordWrap(True)
+        self.verify_plot = pg.GraphicsLayoutWidget()
+        self.verify_plot.setBackground("k")
+        self.verify_item = self.verify_plot.addPlot(title="Verify: targets (o), landed (x), plane frame (mm)")
+        self.verify_item.setAspectLocked(True)
+        self.verify_plot.setVisible(False)
+        self.verify_result = None
+        self._verify_worker = None
         self.stats = QLabel("not running")
         self.stats.setWordWrap(True)
         self.view = pg.GraphicsLayoutWidget()
@@ -81,7 +97,8 @@ class LivePage(QWidget):
         self.frame_item = pg.ImageItem()
         self.vb.addItem(self.frame_item)
         row = QHBoxLayout()
-        for w in (self.start_button, self.stop_button, self.blank_button, QLabel("Method"), self.method, self.freeze):
+        for w in (self.start_button, self.stop_button, self.blank_button, QLabel("Method"), self.method, self.freeze,
+                  self.verify_button):
             row.addWidget(w)
         row.addStretch(1)
         v = QVBoxLayout(self)
@@ -89,18 +106,25 @@ class LivePage(QWidget):
         v.addWidget(self.note)
         v.addLayout(row)
         v.addWidget(QLabel("Pre-warped projector frame:"))
-        v.addWidget(self.view, 1)
+        views = QHBoxLayout()
+        views.addWidget(self.view, 2)
+        views.addWidget(self.verify_plot, 1)
+        v.addLayout(views, 1)
         v.addWidget(self.stats)
+        v.addWidget(self.verify_label)
         self.start_button.clicked.connect(self.start)
         self.stop_button.clicked.connect(self.stop)
         self.blank_button.clicked.connect(self.blank)
         self.freeze.toggled.connect(self._freeze)
+        self.verify_button.clicked.connect(self.verify)
         self.timer = QTimer(self)
         self.timer.setInterval(15)
         self.timer.timeout.connect(self._pull)
         self._unsubscribe = session.subscribe(self._model_changed)
         self.frames_shown = 0
         self._update()
+        # after the plots joined the layout: Qt deletes children in order, the menus last
+        adopt_new_toplevels(self, before)
 
     def _model_changed(self, ev: Event) -> None:
         if ev.field in ("calibration", "steps"):
@@ -123,6 +147,7 @@ class LivePage(QWidget):
         why = self.why_not()
         running = self.pipeline is not None
         self.start_button.setEnabled(not why and not running)
+        self.verify_button.setEnabled(not why and self._verify_worker is None)
         self.stop_button.setEnabled(running)
         self.note.setText(why or ("running" if running else "ready: a 50 mm grid over the correction area"))
 
@@ -186,6 +211,65 @@ class LivePage(QWidget):
             self.stats.setText(f"{fps} fps, latency {lat} ms, {s['frames']} frames ({s['dropped']} dropped); "
                                f"stages (ms): {st}" + (f"; {s['last_error']}" if s["last_error"] else ""))
 
+    # --- Verify ---------------------------------------------------------------------------
+    def verify(self):
+        """Run :func:`app.evaluate.evaluate` with the session's calibration on a worker. On the
+        virtual rig the dots' landing points come from its ground truth (a rig of the same
+        surface and configuration); on real hardware this is not built yet (says so)."""
+        why = self.why_not()
+        if why:
+            self.verify_label.setText(f"Verify: {why}")
+            return None
+        rig = self.controller.device.rig
+        if rig is None:
+            self.verify_label.setText("Verify on real hardware (detecting projected dots in the colour frame) is not "
+                                      "built yet; it runs on the virtual rig")
+            return None
+        from app.evaluate import evaluate
+        from ui.workers import Worker
+
+        w = Worker(evaluate, self.session.calibration, rig.surface, method=self.method.currentText(), points=20,
+                   seed=0, config=rig.config)
+        w.signals.returned.connect(self._verified)
+        w.signals.errored.connect(self._verify_failed)
+        w.signals.finished.connect(self._verify_done)
+        self._verify_worker = w
+        self.verify_label.setText("Verify: running (dots on the virtual rig, landing points from its ground truth) ...")
+        self._update()
+        return w.start()
+
+    def _verified(self, res) -> None:
+        self.verify_result = res
+        s = res.summary
+        if s["rmse_mm"] is None:
+            self.verify_label.setText(f"Verify: none of the {s['n_requested']} dots was found")
+            return
+        self.verify_label.setText(
+            f"Verify ({s['method']}, {s['n']} of {s['n_requested']} dots, {s['surface']}): RMSE {s['rmse_mm']:.2f} mm, "
+            f"mean {s['mean_mm']:.2f} mm, max {s['max_mm']:.2f} mm ({s['error_pct']:.2f} % of the area's diagonal)")
+        p = self.verify_item
+        p.clear()
+        W, H = res.size_mm
+        p.plot([0, W, W, 0, 0], [0, 0, H, H, 0], pen=pg.mkPen("#808080"))
+        t, l = res.targets_mm, res.landed_mm
+        ok = np.all(np.isfinite(l), axis=1)
+        p.plot(t[:, 0], t[:, 1], pen=None, symbol="o", symbolBrush=None, symbolPen="#40c0ff", symbolSize=8)
+        p.plot(l[ok, 0], l[ok, 1], pen=None, symbol="x", symbolBrush="#ff6040", symbolPen="#ff6040", symbolSize=8)
+        self.verify_plot.setVisible(True)
+
+    def _verify_failed(self, exc) -> None:
+        self.verify_label.setText(f"Verify failed: {exc}")
+
+    def _verify_done(self) -> None:
+        from ui.calibration_pages import retire
+
+        retire(self._verify_worker)
+        self._verify_worker = None
+        self._update()
+        self.verify_finished.emit()
+
     def dispose(self) -> None:
+        if self._verify_worker is not None:
+            self._verify_worker.done.wait(120)
         self.stop()
         self._unsubscribe()

@@ -86,7 +86,15 @@ class MainWindow(QMainWindow):
 
         self.live_page = LivePage(self.session, self.controller)
         self.live_page.status_message.connect(lambda m: self.statusBar().showMessage(m, 10000))
-        self.pages = {"devices": self.devices_page, "live": self.live_page}
+        from ui.calibration_pages import CameraCalibrationPage, ProjectionAreaPage, ProjectorCalibrationPage
+
+        self.camera_page = CameraCalibrationPage(self.session, self.controller)
+        self.projector_page = ProjectorCalibrationPage(self.session, self.controller, self.camera_page)
+        self.area_page = ProjectionAreaPage(self.session, self.controller)
+        for page in (self.camera_page, self.projector_page, self.area_page):
+            page.status_message.connect(lambda m: self.statusBar().showMessage(m, 10000))
+        self.pages = {"devices": self.devices_page, "camera": self.camera_page, "projector": self.projector_page,
+                      "area": self.area_page, "live": self.live_page}
         for key, title in STEPS:
             if key not in self.pages:
                 self.pages[key] = page = PendingPage(key, title)
@@ -314,6 +322,8 @@ class MainWindow(QMainWindow):
             self._shut_down = True
             self.save_settings()
             self.live_page.dispose()
+            for page in (self.area_page, self.projector_page, self.camera_page):
+                page.dispose()
             self.devices_page.stop()
             self.controller.shutdown()
             self._unsubscribe()

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from PySide6.QtWidgets import QApplication
 
-from app.session import DeviceChoice, StepStatus
+from app.session import STEPS, DeviceChoice, StepStatus
 from calibration.calfile import load_calibration
 from ui.app import build_window
 from ui.devices_page import DEPTH_RANGE_MM
@@ -121,14 +121,10 @@ def test_test_pattern_reaches_the_simulated_camera(qtbot, win):
 
 def test_step_gates_and_override_warning(qtbot, win):
     s = win.session
-    from ui.main_window import PENDING, module_available
-
-    for i, key in enumerate(["camera", "projector", "area"], start=1):
-        missing = [m for m in PENDING[key][0] if not module_available(m)]
-        assert win.sidebar.item(i).text().endswith("not yet available")
+    for i, key in enumerate(["camera", "projector", "area"], start=1):  # built pages: to do, not passable
+        assert win.sidebar.item(i).text() == f"{i + 1}  {dict(STEPS)[key]}"
         st = win.session.steps[key]
-        assert st.state == "unavailable" and not st.passable
-        assert st.message == ("needs " + ", ".join(missing) if missing else "its GUI page is not built yet")
+        assert st.state == "todo" and not st.passable
     win.sidebar.setCurrentRow(2)  # Projector calibration before Devices passed: refused
     assert s.current_step == "devices" and win.sidebar.currentRow() == 0
     s.set_step("devices", StepStatus("failed", "no depth"))
