@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -20,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from calibration.fileio import atomic_write_bytes
 from calibration.models import DIST_LENGTHS, CameraModel
 
 FORMAT = "omnisurface-calibration"
@@ -193,24 +192,4 @@ def load_calibration(path: str | Path) -> Calibration:
 
 def save_calibration(cal: Calibration, path: str | Path) -> Path:
     """Write atomically; an existing file is kept as ``PATH.bak``. Returns the path."""
-    path = Path(path)
-    data = (json.dumps(cal.to_json(), indent=1) + "\n").encode()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        if path.exists():
-            os.replace(path, path.with_name(path.name + ".bak"))
-        os.replace(tmp, path)
-        dfd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write_bytes(path, (json.dumps(cal.to_json(), indent=1) + "\n").encode(), backup=True)
