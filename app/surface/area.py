@@ -6,12 +6,14 @@ Steps (each a pure function, :func:`detect_projection_area` runs them on devices
 
 1. show full white and full black on the projector, capture the colour frame of
    each; the footprint is the largest connected component of the difference above
-   a threshold (a fifth of the robust maximum of the difference, so the threshold follows
-   the surface's albedo and the exposure) (:func:`footprint_mask`);
+   a fifth of its robust maximum (low, because the far side of the footprint and
+   slopes facing away are much dimmer), holes filled, with its edge placed at half
+   the *local* brightness (:func:`footprint_mask`);
 2. four corners, robust to edges that bend on non-planar surfaces: the contour
    point extreme along each image diagonal, then refined by intersecting straight
-   lines fitted to the contour only *near* the corner, where a bent edge is still
-   straight (:func:`footprint_corners`);
+   lines fitted to the contour only *near* the corner (15 % of the footprint's
+   size), where a bent edge is still straight, each moved out half a pixel to the
+   lit/unlit boundary (:func:`footprint_corners`);
 3. the depth frame lifted to 3-D in the colour frame (calibration's depth model and
    ``T_color_depth``), projected into the colour image to pick the depth points that
    fall inside the footprint (:func:`depth_points_color`);
