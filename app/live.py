@@ -81,6 +81,7 @@ class LivePipeline:
         self._content_img = None
         self._content_dirty = True
         self._lock = threading.Lock()
+        self._stats_lock = threading.Lock()
         self._times = {k: deque(maxlen=window) for k in STAGES}
         self._latency = deque(maxlen=window)
         self._shown_at = deque(maxlen=window)
@@ -155,11 +156,12 @@ class LivePipeline:
         t["remap_ms"] = 1000.0 * (t2 - t1)
         t["show_ms"] = 1000.0 * (t3 - t2)
         t["total_ms"] = 1000.0 * (t3 - t0)
-        for k, v in t.items():
-            self._times[k].append(v)
-        self._latency.append(1000.0 * (t3 - t_arrival))
-        self._shown_at.append(t3)
-        self.frames += 1
+        with self._stats_lock:
+            for k, v in t.items():
+                self._times[k].append(v)
+            self._latency.append(1000.0 * (t3 - t_arrival))
+            self._shown_at.append(t3)
+            self.frames += 1
         self.last_frame = self._out
         return self._out
 
@@ -239,10 +241,13 @@ class LivePipeline:
     # --- figures ------------------------------------------------------------------------------
     def stats(self) -> dict:
         """Median per-stage times (ms) over the last frames, fps, latency, counters."""
-        med = {k: float(np.median(v)) if len(v) else None for k, v in self._times.items()}
-        shown = list(self._shown_at)
+        with self._stats_lock:
+            times = {k: list(v) for k, v in self._times.items()}
+            shown = list(self._shown_at)
+            latency = list(self._latency)
+        med = {k: float(np.median(v)) if len(v) else None for k, v in times.items()}
         fps = (len(shown) - 1) / (shown[-1] - shown[0]) if len(shown) > 1 and shown[-1] > shown[0] else None
         return {"stages_ms": med, "fps": fps,
-                "latency_ms": float(np.median(self._latency)) if self._latency else None,
+                "latency_ms": float(np.median(latency)) if latency else None,
                 "frames": self.frames, "dropped": self.dropped, "connected": self.connected,
                 "last_error": self.last_error, "method": self.warper.method}
