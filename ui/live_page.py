@@ -84,9 +84,9 @@ class LivePage(QWidget):
         self.verify_label.setWordWrap(True)
         self.verify_plot = pg.GraphicsLayoutWidget()
         self.verify_plot.setBackground("k")
-        self.verify_item = self.verify_plot.addPlot(title="Verify: targets (o), landed (x), plane frame (mm)")
+        self.verify_item = self.verify_plot.addPlot(title="Verify, plane frame (mm): o target, x landed")
         self.verify_item.setAspectLocked(True)
-        self.verify_plot.setVisible(False)
+        self.verify_plot.setFixedWidth(380)
         self.verify_result = None
         self._verify_worker = None
         self.stats = QLabel("not running")
@@ -107,8 +107,8 @@ class LivePage(QWidget):
         v.addLayout(row)
         v.addWidget(QLabel("Pre-warped projector frame:"))
         views = QHBoxLayout()
-        views.addWidget(self.view, 2)
-        views.addWidget(self.verify_plot, 1)
+        views.addWidget(self.view, 1)
+        views.addWidget(self.verify_plot)
         v.addLayout(views, 1)
         v.addWidget(self.stats)
         v.addWidget(self.verify_label)
@@ -255,7 +255,7 @@ class LivePage(QWidget):
         ok = np.all(np.isfinite(l), axis=1)
         p.plot(t[:, 0], t[:, 1], pen=None, symbol="o", symbolBrush=None, symbolPen="#40c0ff", symbolSize=8)
         p.plot(l[ok, 0], l[ok, 1], pen=None, symbol="x", symbolBrush="#ff6040", symbolPen="#ff6040", symbolSize=8)
-        self.verify_plot.setVisible(True)
+        p.autoRange()
 
     def _verify_failed(self, exc) -> None:
         self.verify_label.setText(f"Verify failed: {exc}")

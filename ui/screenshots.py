@@ -4,7 +4,8 @@
 
 Runs on Qt's offscreen platform with two screens (the app's and a 1920x1080
 projector screen), connects the virtual rig, shows the test pattern on the
-projector, and saves one PNG per step (``gui-1-devices.png``, ...). Files are
+projector, runs steps 2-4 through their pages with the virtual board, starts Live
+and runs Verify, and saves one PNG per step (``gui-1-devices.png``, ...). Files are
 written atomically; existing ones are replaced only with ``--overwrite``.
 """
 
@@ -85,30 +86,51 @@ def main(argv: list[str] | None = None) -> int:
         atomic_write_bytes(path, bytes(buf.data()))
         print(path)
 
-    for i, (key, _) in enumerate(STEPS):
-        if key == "live":
-            # Live needs a calibration with a projection area; steps 2-4 have no GUI pages yet,
-            # so the picture uses the virtual rig's true calibration and the area detected by
-            # app.surface.area on an identical rig
-            from app.sim import RigConfig, VirtualRig
-            from app.surface.area import detect_projection_area
-            from ui.main_window import mark_steps_from_calibration
+    def run_job(step_page, button) -> None:
+        button.click()
+        spin_until(lambda: step_page.job is None, timeout_s=300.0)
+        if step_page.last_error:
+            raise RuntimeError(f"{button.text()}: {step_page.last_error}")
 
-            ref = VirtualRig("wavy", RigConfig(seed=0).scaled(args.scale))
-            cal = ref.truth.calibration()
-            cal.projection_area = detect_projection_area(ref.camera, ref.projector, cal).to_json()
-            win.session.set_calibration(cal, dirty=False)
-            mark_steps_from_calibration(win.session, cal, "the virtual rig's truth")
+    def calibrate_through_the_pages(key: str) -> None:
+        """Steps 2-4 as an operator runs them on the virtual rig (the virtual board)."""
+        if key == "camera":
+            cam = win.camera_page
+            for _ in range(6):
+                run_job(cam, cam.virtual_button)
+                run_job(cam, cam.capture_button)
+            run_job(cam, cam.calibrate_button)
+        elif key == "projector":
+            prj = win.projector_page
+            for _ in range(5):
+                run_job(prj, prj.virtual_button)
+                run_job(prj, prj.capture_button)
+            run_job(prj, prj.calibrate_button)
+            prj.pose_list.setCurrentRow(0)
+        elif key == "area":
+            run_job(win.area_page, win.area_page.detect_button)
+            win.area_page.accept_button.click()
+
+    for i, (key, _) in enumerate(STEPS):
+        win.session.set_current_step(key)  # the model, not the sidebar: no gate, nothing overridden
+        app.processEvents()
+        calibrate_through_the_pages(key)
+        if key == "live":
             win.live_page.start()
             spin_until(lambda: win.live_page.frames_shown >= 4)
             win.live_page._pull()
-        win.session.set_current_step(key)  # the model, not the sidebar: no gate, nothing overridden
+            win.live_page.stop()
+            win.live_page.verify()
+            spin_until(lambda: win.live_page._verify_worker is None, timeout_s=300.0)
+            for _ in range(5):  # the Verify plot appeared: let the layout settle
+                app.processEvents()
+            win.live_page.verify_item.autoRange()
         app.processEvents()
         if key == "devices":
             page.timer.stop()  # freeze the preview for a stable picture
         save(win.grab(), args.out / names[i])
-        if key == "live":
-            win.live_page.stop()
+        if key == "devices":
+            page.timer.start()
     win.ask_unsaved = lambda: "discard"
     win.close()
     return 0

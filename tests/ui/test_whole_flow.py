@@ -16,7 +16,7 @@ from ui_fixtures import no_leaked_widgets, settings  # noqa: F401
 
 SCALE = 0.5
 CAMERA_VIEWS = 6
-PROJECTOR_POSES = 4
+PROJECTOR_POSES = 5
 JOB_TIMEOUT_MS = 120000
 
 
@@ -74,7 +74,17 @@ def test_devices_to_live_on_the_virtual_rig_verifies_under_2_mm(qtbot, win):
         assert run_job(qtbot, prj, prj.capture_button.click) == ""
     assert len(prj.captures) == PROJECTOR_POSES
     assert max(fractions) >= 900 and len(set(fractions)) > 10   # progress went through the sequence
-    assert prj.map_item.image is not None and np.isfinite(prj.map_item.image).mean() > 0.2
+    assert prj.map_item.image is not None and np.isfinite(prj.map_item.image).any()
+    # each pose's decoded corner -> projector correspondences against the rig's truth: the
+    # board corners (known pose) projected by the true projector model
+    cfg = win.controller.device.rig.config
+    T_proj_world = np.linalg.inv(cfg.T_world_proj)
+    for k, c in enumerate(prj.captures):
+        T = prj._virtual_poses[k]
+        P = c["pose"].object_mm @ T[:3, :3].T + T[:3, 3]
+        u, v, front = cfg.projector.project(P @ T_proj_world[:3, :3].T + T_proj_world[:3, 3])
+        err = np.hypot(u - c["pose"].projector_px[:, 0], v - c["pose"].projector_px[:, 1])
+        assert front.all() and len(err) >= 40 and np.median(err) < 0.5 and err.max() < 2.0, (k, err)
     assert run_job(qtbot, prj, prj.calibrate_button.click) == ""
     assert s.steps["projector"].state == "ok", s.steps["projector"].message
     assert len(prj.rig_plot.listDataItems()) >= 2 * 5 + PROJECTOR_POSES   # two frusta and the board poses
@@ -108,4 +118,5 @@ def test_devices_to_live_on_the_virtual_rig_verifies_under_2_mm(qtbot, win):
     summary = res.summary
     assert summary["n"] >= 15
     assert summary["rmse_mm"] < 2.0, summary
-    assert "RMSE" in live.verify_label.text() and live.verify_plot.isVisible()
+    assert "RMSE" in live.verify_label.text()
+    assert len(live.verify_item.listDataItems()) == 3   # the area outline, the targets, the landed dots
