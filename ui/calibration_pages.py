@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 import pyqtgraph as pg
 from PySide6.QtCore import Qt, QTimer, Signal
-from PySide6.QtWidgets import (QGridLayout, QHBoxLayout, QLabel, QLineEdit, QListWidget, QProgressBar, QPushButton,
+from PySide6.QtWidgets import (QCheckBox, QGridLayout, QHBoxLayout, QLabel, QLineEdit, QListWidget, QProgressBar, QPushButton,
                                QVBoxLayout, QWidget)
 
 from app import __version__
@@ -191,6 +191,36 @@ def camera_advice(cc) -> list[str]:
     return out
 
 
+#: automatic capture: the board counts as still when its corners move less than this
+#: (px) over AUTO_STILL_FRAMES detections in a row, and as new when its pose descriptor
+#: differs from every captured view's by more than AUTO_NEW_DISTANCE
+AUTO_STILL_PX = 1.0
+AUTO_STILL_FRAMES = 3
+AUTO_NEW_DISTANCE = 0.08
+
+
+def pose_descriptor(det, spec: BoardSpec, size: tuple[int, int]) -> np.ndarray:
+    """Where the board is in the image and how it is tilted, from its corners alone:
+    centroid (fractions of the image), apparent size (fraction of the diagonal), and the
+    foreshortening of opposite edges (log length ratios: a tilt about each board axis)."""
+    w, h = size
+    c = det.image_px
+    if spec.kind == "chess" and len(c) == spec.rows * spec.cols:
+        g = c.reshape(spec.rows, spec.cols, 2)
+        top, bottom = g[0, -1] - g[0, 0], g[-1, -1] - g[-1, 0]
+        left, right = g[-1, 0] - g[0, 0], g[-1, -1] - g[0, -1]
+        lr = np.log(np.linalg.norm(top) / np.linalg.norm(bottom))
+        ud = np.log(np.linalg.norm(left) / np.linalg.norm(right))
+    else:
+        lr = ud = 0.0
+    extent = np.linalg.norm(c.max(axis=0) - c.min(axis=0)) / np.hypot(w, h)
+    return np.array([c[:, 0].mean() / w, c[:, 1].mean() / h, extent, lr, ud])
+
+
+def is_new_pose(desc: np.ndarray, captured: list[np.ndarray], min_distance: float = AUTO_NEW_DISTANCE) -> bool:
+    return all(np.linalg.norm(desc - d) > min_distance for d in captured)
+
+
 def project_points(model, P: np.ndarray) -> np.ndarray:
     """(N, 3) colour-frame points -> (N, 2) pixels (NaN behind the camera)."""
     P = np.asarray(P, np.float64).reshape(-1, 3)
@@ -357,6 +387,11 @@ class CameraCalibrationPage(_StepPage):
         self.capture_button = QPushButton("Capture view")
         self.clear_button = QPushButton("Clear views")
         self.calibrate_button = QPushButton("Calibrate")
+        self.auto = QCheckBox("Auto capture")
+        self.auto.setToolTip("capture when the board is still and its position or tilt is new")
+        self._still = 0
+        self._last_px: np.ndarray | None = None
+        self.detections_seen = 0
         self.factory_button = QPushButton("Use factory intrinsics")
         self.factory_button.setToolTip("the RealSense's own colour intrinsics (no board needed)")
         self.views_label = QLabel("0 views")
@@ -375,7 +410,7 @@ class CameraCalibrationPage(_StepPage):
         self.err_plot.addItem(self.err_bars)
 
         row = QHBoxLayout()
-        for w in (QLabel("Board"), self.board, self.virtual_button, self.capture_button, self.clear_button,
+        for w in (QLabel("Board"), self.board, self.virtual_button, self.capture_button, self.auto, self.clear_button,
                   self.calibrate_button, self.factory_button, self.views_label):
             row.addWidget(w)
         row.addStretch(1)
@@ -464,10 +499,30 @@ class CameraCalibrationPage(_StepPage):
             w.start()
 
     def _detected(self, det) -> None:
+        self.detections_seen += 1
         if det is None:
             self.corners_item.setData([], [])
+            self._still, self._last_px = 0, None
+            return
+        self.corners_item.setData(det.image_px[:, 0], det.image_px[:, 1])
+        px = det.image_px
+        if self._last_px is not None and self._last_px.shape == px.shape \
+                and float(np.max(np.linalg.norm(px - self._last_px, axis=1))) < AUTO_STILL_PX:
+            self._still += 1
         else:
-            self.corners_item.setData(det.image_px[:, 0], det.image_px[:, 1])
+            self._still = 0
+        self._last_px = px
+        if self.auto.isChecked() and self._still >= AUTO_STILL_FRAMES - 1 and not self._busy():
+            size = self._image_size()
+            spec = self.spec()
+            desc = pose_descriptor(det, spec, size)
+            if is_new_pose(desc, [pose_descriptor(v, spec, size) for v in self.views]):
+                self._still = 0
+                self.capture()
+
+    def _image_size(self) -> tuple[int, int]:
+        dev = self.controller.device
+        return tuple(dev.source.color_model.size) if dev is not None else (1, 1)
 
     def _detect_done(self) -> None:
         retire(self._detecting)

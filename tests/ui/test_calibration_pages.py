@@ -14,21 +14,33 @@ from calibration.boards import BoardSpec
 from calibration.camera import calibrate_camera
 from calibration.detect import Detection, board_object_points
 from ui.app import build_window
-from ui.calibration_pages import camera_advice, project_points
+from ui.calibration_pages import AUTO_STILL_FRAMES, camera_advice, project_points
 from ui_fixtures import no_leaked_widgets, settings  # noqa: F401
 
 SCALE = 0.25
 SPEC = BoardSpec.parse("chess:9x6:18")
 
 
-@pytest.fixture
-def win(qtbot, settings):
+def make_window(qtbot, settings, scale):
     opts = types.SimpleNamespace(rig="sim", surface="plane", projector_screen=None, calib=None, live=False,
-                                 sim_scale=SCALE)
+                                 sim_scale=scale)
     w = build_window(opts, QApplication.instance(), settings)
     qtbot.addWidget(w)
     w.ask_unsaved = lambda: "discard"
     w.show()
+    return w
+
+
+@pytest.fixture
+def win(qtbot, settings):
+    w = make_window(qtbot, settings, SCALE)
+    yield w
+    w.close()
+
+
+@pytest.fixture
+def win_half(qtbot, settings):  # the board's corners need the rig at half resolution
+    w = make_window(qtbot, settings, 0.5)
     yield w
     w.close()
 
@@ -115,3 +127,23 @@ def test_cancel_stops_the_gray_code_sequence(qtbot, win):
     assert "cancelled" in page.note.text()
     assert page.captures == [] and 3 <= len(steps) < 40   # stopped well before the 42 patterns
     assert win.controller.pump is not None
+
+
+def test_auto_capture_takes_a_still_new_pose_once(qtbot, win_half):
+    win = win_half
+    connect(qtbot, win)
+    page = win.camera_page
+    win.session.set_current_step("camera")   # its live view (and detection) runs while it is shown
+    page.auto.setChecked(True)
+    with qtbot.waitSignal(page.job_finished, timeout=60000):
+        page.virtual_button.click()
+    qtbot.waitUntil(lambda: len(page.views) == 1, timeout=60000)
+    n = page.detections_seen
+    qtbot.waitUntil(lambda: page.detections_seen >= n + 2 * AUTO_STILL_FRAMES + 2, timeout=60000)
+    assert len(page.views) == 1   # still, but not new: no second capture of the same pose
+    with qtbot.waitSignal(page.job_finished, timeout=60000):
+        page.virtual_button.click()
+    qtbot.waitUntil(lambda: len(page.views) == 2, timeout=60000)
+    # the two captured views are the rig's first two camera poses: their corners differ
+    a, b = page.views
+    assert np.median(np.linalg.norm(a.image_px - b.image_px, axis=1)) > 10
