@@ -483,8 +483,10 @@ class CameraCalibrationPage(_StepPage):
         if fs is None or seq == self._seen_seq:
             return
         self._seen_seq = seq
+        first = self.color_item.image is None or self.color_item.image.shape != fs.color.shape
         self.color_item.setImage(fs.color[..., ::-1], autoLevels=False, levels=(0, 255))
-        self.color_vb.autoRange(padding=0)
+        if first:
+            self.color_vb.autoRange(padding=0)
         if self._detecting is None:
             try:
                 spec = self.spec()

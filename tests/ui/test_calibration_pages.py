@@ -147,3 +147,16 @@ def test_auto_capture_takes_a_still_new_pose_once(qtbot, win_half):
     # the two captured views are the rig's first two camera poses: their corners differ
     a, b = page.views
     assert np.median(np.linalg.norm(a.image_px - b.image_px, axis=1)) > 10
+
+
+def test_a_calibration_in_the_model_shows_in_the_steps(qtbot, win):
+    connect(qtbot, win)
+    cal = win.controller.device.rig.truth.calibration()
+    assert not win.area_page.detect_button.isEnabled()   # no projector model yet
+    assert win.camera_page.camera_model() is None
+    win.session.set_calibration(cal, path="rig.json", dirty=False)
+    assert win.area_page.detect_button.isEnabled()
+    assert "loaded calibration" in win.camera_page.result_label.text()
+    assert win.camera_page.camera_model() is cal.camera
+    win.session.set_calibration(None, dirty=False)
+    assert not win.area_page.detect_button.isEnabled()
