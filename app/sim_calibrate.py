@@ -50,7 +50,11 @@ def board_poses(rig: VirtualRig, spec: BoardSpec, n: int, seed: int = 0, max_tri
         spread = (70, 40) if in_projector else (230, 130)
         c = np.array([rng.uniform(-spread[0], spread[0]) + (0 if in_projector else -70),
                       rng.uniform(-spread[1], spread[1]) + (0 if in_projector else -40), 0.0])
-        c[2] = float(rig.surface.h(np.array([c[0]]), np.array([c[1]]))[0]) + rng.uniform(70, 170)
+        # above the highest point of the surface under the board (a corner rises towards the devices)
+        radius = 0.5 * np.hypot((spec.cols + 2) * sq, (spec.rows + 2) * sq)
+        gx, gy = np.meshgrid(np.linspace(-radius, radius, 9), np.linspace(-radius, radius, 9))
+        h_under = float(np.max(rig.surface.h(c[0] + gx, c[1] + gy)))
+        c[2] = h_under + rng.uniform(40, 140)
         T = make_T(R, c - R @ centre)
         board = SimBoard(spec, T)
         outline = np.array([[x, y, 0.0] for x in board.xlim for y in board.ylim])
@@ -108,6 +112,16 @@ def simulate_calibration(surface="plane", poses: int = 12, seed: int = 0, scale:
             cfg = cfg.scaled(scale)
         rig = VirtualRig(load_surface(surface) if isinstance(surface, str) else surface, cfg)
     spec = BoardSpec.parse(board)
+    if board == DEFAULT_BOARD:
+        # a smaller print where the surface leaves little room (a room corner rises towards
+        # the devices, so the board is held closer and the projector lights less of it)
+        for scale_sq in (1.0, 0.75, 0.6):
+            spec = BoardSpec(spec.kind, spec.cols, spec.rows, round(18.0 * scale_sq, 1))
+            try:
+                board_poses(rig, spec, poses, seed=seed)
+                break
+            except RuntimeError:
+                continue
     cam_size, prj_size = rig.camera.color_model.size, rig.projector.size
     layout = GrayCodeLayout(prj_size)
     seq = patterns(prj_size)
