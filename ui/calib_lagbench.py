@@ -88,6 +88,12 @@ def main(argv: list[str] | None = None) -> int:
     job("projector calibrate", prj, prj.calibrate_button)
     s.set_current_step("area")
     job("area detect", area, area.detect_button)
+    area.accept_button.click()
+    s.set_current_step("live")
+    live = win.live_page
+    live.verify()
+    spin(cond=lambda: live._verify_worker is None)
+    verify = live.verify_result.summary if live.verify_result is not None else {}
     res = {"idle": {"worst_ms": round(idle.worst_ms, 1), "p99_ms": round(idle.percentile_ms(99), 1)}}
     for kind, rr in runs.items():
         lags = [x for _, ls in rr for x in ls]
@@ -95,6 +101,9 @@ def main(argv: list[str] | None = None) -> int:
                      "worst_ms": round(max(lags), 1) if lags else 0.0,
                      "p99_ms": round(float(np.percentile(lags, 99)), 1) if lags else 0.0,
                      "worst_per_run_ms": [round(max(ls), 1) if ls else 0.0 for _, ls in rr]}
+    res["verify"] = {k: (round(verify[k], 3) if isinstance(verify.get(k), float) else verify.get(k))
+                     for k in ("rmse_mm", "mean_mm", "max_mm", "n")}
+    res["steps"] = {k: st.state for k, st in s.steps.items()}
     res["scale"] = args.scale
     win.close()
     if args.json:
