@@ -1,6 +1,6 @@
 """How long the GUI thread stalls while steps 2-4 run their jobs on the virtual rig.
 
-    python -m ui.calib_lagbench [--scale 0.5] [--views 6] [--poses 5] [--json]
+    python -m ui.calib_lagbench [--scale 0.5] [--views 8] [--poses 5] [--json]
 
 Offscreen. Drives the camera, projector and area pages as an operator would (the
 virtual board), with the timer-lag probe (a 5 ms timer on the GUI thread) running
@@ -24,7 +24,7 @@ import time
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m ui.calib_lagbench", description=__doc__.split("\n\n")[0])
     ap.add_argument("--scale", type=float, default=0.5)
-    ap.add_argument("--views", type=int, default=6)
+    ap.add_argument("--views", type=int, default=8)
     ap.add_argument("--poses", type=int, default=5)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)

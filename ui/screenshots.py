@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
         """Steps 2-4 as an operator runs them on the virtual rig (the virtual board)."""
         if key == "camera":
             cam = win.camera_page
-            for _ in range(6):
+            for _ in range(8):
                 run_job(cam, cam.virtual_button)
                 run_job(cam, cam.capture_button)
             run_job(cam, cam.calibrate_button)

@@ -15,7 +15,7 @@ from ui.app import build_window
 from ui_fixtures import no_leaked_widgets, settings  # noqa: F401
 
 SCALE = 0.5
-CAMERA_VIEWS = 6
+CAMERA_VIEWS = 8
 PROJECTOR_POSES = 5
 JOB_TIMEOUT_MS = 120000
 
