@@ -67,7 +67,8 @@ def run_bench(frames: int = 10000, surface: str = "wavy", method: str = "geometr
     for i in range(10):
         warper.update(refiner.refine(crop(depth_bank[i % bank])), offset=(x0, y0))
         out = warper.apply(content, dst=out)
-    m1, m2 = warper.map1.copy(), warper.map2.copy()
+    # the floor: one remap of the whole projector frame with precomputed fixed-point maps
+    m1, m2 = cv2.convertMaps(warper.full_map(), None, cv2.CV_16SC2)
     rss0 = _rss_mb()
     frame_ms = np.empty(frames)
     floor_ms = np.empty(frames)

@@ -123,8 +123,10 @@ class _MapBase:
         self.T_depth_proj = invert_T(cal.T_color_depth) @ invert_T(cal.T_proj_color)
         self.coarse = None          # (ny, nx, 2) float32 content px, OUTSIDE where nothing
         self.coarse_plane = None    # (ny, nx, 3) surface points in the plane frame (NaN on a miss)
-        self.map1 = self.map2 = None
-        self._full = None
+        self.map1 = self.map2 = None       # fixed-point maps of the cropped part (see _finish)
+        self._crop = (0, 0, 0, 0)          # projector pixels x0:x1, y0:y1 that can show content
+        self._crop_map = None
+        self._full_cache = None
         #: time of the last update's stages (ms): ``intersect_ms`` (surface -> coarse map), ``upsample_ms``
         self.timings: dict[str, float] = {}
 
@@ -134,30 +136,67 @@ class _MapBase:
         c = np.where(np.isfinite(content_px), content_px, OUTSIDE).astype(np.float32).reshape(ny, nx, 2)
         self.coarse = c
         w, h = self.proj_size
+        self._full_cache = None
         if self._aligned:
+            # only the projector pixels whose coarse neighbours can see the content are
+            # resampled (the rest is black): nodes two beyond the last one inside the
+            # content, one of them as a margin so the values equal the full upsampling
             s = self.step
-            self._padded = cv2.resize(c, (w + 2 * s, h + 2 * s), dst=getattr(self, "_padded", None),
-                                      interpolation=cv2.INTER_LINEAR)
-            self._full = self._padded[s:s + h, s:s + w]
+            gw, gh = self.grid.size_px
+            inside = (c[..., 0] > -2) & (c[..., 0] < gw + 1) & (c[..., 1] > -2) & (c[..., 1] < gh + 1)
+            if not inside.any():
+                self._crop = (0, 0, 0, 0)
+                self.map1 = self.map2 = np.zeros((0, 0, 2), np.int16)
+                self.timings["upsample_ms"] = 1000.0 * (time.perf_counter() - t0)
+                return
+            rows, cols = np.nonzero(inside.any(axis=1))[0], np.nonzero(inside.any(axis=0))[0]
+            a, b = max(cols[0] - 2, 0), min(cols[-1] + 3, nx)
+            ia, ib = max(rows[0] - 2, 0), min(rows[-1] + 3, ny)
+            sub = cv2.resize(np.ascontiguousarray(c[ia:ib, a:b]), ((b - a) * s, (ib - ia) * s),
+                             interpolation=cv2.INTER_LINEAR)
+            x0, x1 = a * s, min((b - 2) * s, w)
+            y0, y1 = ia * s, min((ib - 2) * s, h)
+            self._crop = (x0, x1, y0, y1)
+            self._crop_map = sub[s:s + (y1 - y0), s:s + (x1 - x0)]
         else:
-            self._full = cv2.remap(c, self._up_x, self._up_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        self.map1, self.map2 = cv2.convertMaps(self._full, None, cv2.CV_16SC2)
+            self._crop = (0, w, 0, h)
+            self._crop_map = cv2.remap(c, self._up_x, self._up_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        self.map1, self.map2 = cv2.convertMaps(self._crop_map, None, cv2.CV_16SC2)
         self.timings["upsample_ms"] = 1000.0 * (time.perf_counter() - t0)
 
     def apply(self, content: np.ndarray, dst: np.ndarray | None = None) -> np.ndarray:
-        """The projector image: ``content`` (the grid's size) resampled through the map."""
+        """The projector image: ``content`` (the grid's size) resampled through the map;
+        black outside the part of the projector image that can show content."""
         if self.map1 is None:
             raise RuntimeError("no warp yet: call update() with a surface first")
         gw, gh = self.grid.size_px
         if content.shape[:2] != (gh, gw):
             raise ValueError(f"content must be {gw}x{gh} px (the content grid), got {content.shape[1]}x"
                              f"{content.shape[0]}")
-        return cv2.remap(content, self.map1, self.map2, cv2.INTER_LINEAR, dst=dst,
-                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        w, h = self.proj_size
+        shape = (h, w) + content.shape[2:]
+        if dst is None or dst.shape != shape or dst.dtype != content.dtype:
+            dst = np.zeros(shape, content.dtype)
+        x0, x1, y0, y1 = self._crop
+        dst[:y0] = 0
+        dst[y1:] = 0
+        dst[y0:y1, :x0] = 0
+        dst[y0:y1, x1:] = 0
+        if x1 > x0 and y1 > y0:
+            cv2.remap(content, self.map1, self.map2, cv2.INTER_LINEAR, dst=dst[y0:y1, x0:x1],
+                      borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        return dst
 
     def full_map(self) -> np.ndarray:
         """(H, W, 2) float32 content pixel coordinates of every projector pixel."""
-        return self._full
+        if self._full_cache is None:
+            w, h = self.proj_size
+            full = np.full((h, w, 2), OUTSIDE, np.float32)
+            x0, x1, y0, y1 = self._crop
+            if x1 > x0 and y1 > y0:
+                full[y0:y1, x0:x1] = self._crop_map
+            self._full_cache = full
+        return self._full_cache
 
 
 class GeometricWarper(_MapBase):
