@@ -72,7 +72,7 @@ def cmd_devices(args) -> int:
     for d in devices:
         print(f"{d.name}  serial {d.serial}  firmware {d.firmware}  USB {d.usb_type or '?'}")
         if d.usb2:
-            print(f"  warning: USB 2 link; depth modes offered: "
+            print("  warning: USB 2 link; depth modes offered: "
                   + ", ".join(f"{w}x{h}@{f}" for w, h, f in d.depth_modes[:8])
                   + "; use a USB 3 port and cable for 848x480 depth + 1280x720 colour at 30 fps")
         if d.recommended_firmware and d.firmware and d.recommended_firmware != d.firmware:

@@ -9,7 +9,6 @@ to follow it. ``compare_to_truth`` measures the result against the rig.
 from __future__ import annotations
 
 import time
-from dataclasses import replace
 
 import numpy as np
 

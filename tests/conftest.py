@@ -14,5 +14,5 @@ SHARED_DATA = REPO.parent / "shared" / "data"
 def shared_data():
     """The real public data in ../shared/data; tests skip with a reason where it is absent."""
     if not SHARED_DATA.is_dir():
-        pytest.skip(f"shared data not found at ../shared/data (relative to the repository)")
+        pytest.skip("shared data not found at ../shared/data (relative to the repository)")
     return SHARED_DATA

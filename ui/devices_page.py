@@ -8,7 +8,6 @@ setters, and follows the model when something else changes it.
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pyqtgraph as pg

@@ -4,7 +4,6 @@ devices / record commands."""
 import json
 import sys
 
-import numpy as np
 import pytest
 
 from app.cli import main

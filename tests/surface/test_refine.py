@@ -1,7 +1,6 @@
 """Depth refinement against independent expectations: scipy's Gaussian, analytic
 planes and steps, the virtual rig's ground truth, real D435 frames."""
 
-from dataclasses import replace
 
 import numpy as np
 import pytest

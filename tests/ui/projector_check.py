@@ -24,7 +24,7 @@ def one_pixel_frame(w: int, h: int) -> np.ndarray:
 def main() -> int:
     want = sys.argv[1]
     app = QApplication(sys.argv[:1])
-    from ui.projector_window import ProjectorWindow, native_size
+    from ui.projector_window import ProjectorWindow
 
     screens = {s.name(): s for s in app.screens()}
     scr = screens.get(want) or app.screens()[int(want) if want.isdigit() else 0]
