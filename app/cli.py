@@ -122,13 +122,17 @@ def cmd_sim_render(args) -> int:
 def cmd_sim_bench(args) -> int:
     from app.sim.bench import run_bench
 
-    res = run_bench(args.surface, frames=args.frames, scale=args.scale)
-    if args.json:
+    print_result(run_bench(args.surface, frames=args.frames, scale=args.scale), args.json, width=32)
+    return 0
+
+
+def print_result(res: dict, as_json: bool, width: int = 20) -> None:
+    """One JSON object on stdout, or one ``key value`` line per field."""
+    if as_json:
         print(json.dumps(res))
     else:
         for k, v in res.items():
-            print(f"{k:32s} {v}")
-    return 0
+            print(f"{k:{width}s} {v}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -147,11 +147,9 @@ def cmd_bench(args) -> int:
     res = run_bench(frames=args.frames, surface=args.surface, method=args.method, threads=args.threads,
                     crop_depth=not args.full_depth,
                     progress=lambda m: print(m, file=sys.stderr))
-    if args.json:
-        print(json.dumps(res))
-    else:
-        for k, v in res.items():
-            print(f"{k:20s} {v}")
+    from app.cli import print_result
+
+    print_result(res, args.json)
     return 0
 
 

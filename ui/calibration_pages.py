@@ -236,6 +236,30 @@ def _closed(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 # --- the common page ---------------------------------------------------------------------------
+
+def _page_layout(page, buttons, body, legend=None) -> None:
+    """The layout every calibration page shares: heading, note, a row of buttons,
+    progress with cancel, the page's body (stretching), an optional legend, the result."""
+    row = QHBoxLayout()
+    for w in buttons:
+        row.addWidget(w)
+    row.addStretch(1)
+    prow = QHBoxLayout()
+    prow.addWidget(page.progress, 1)
+    prow.addWidget(page.cancel_button)
+    v = QVBoxLayout(page)
+    v.addWidget(page.head)
+    v.addWidget(page.note)
+    v.addLayout(row)
+    v.addLayout(prow)
+    if isinstance(body, QWidget):
+        v.addWidget(body, 1)
+    else:
+        v.addLayout(body, 1)
+    if legend is not None:
+        v.addWidget(legend)
+    v.addWidget(page.result_label)
+
 class _StepPage(QWidget):
     status_message = Signal(str)
     job_finished = Signal(str)   # the job's name, after its result was shown
@@ -409,21 +433,9 @@ class CameraCalibrationPage(_StepPage):
         self.err_bars = pg.BarGraphItem(x=[], height=[], width=0.7, brush="#4080ff")
         self.err_plot.addItem(self.err_bars)
 
-        row = QHBoxLayout()
-        for w in (QLabel("Board"), self.board, self.virtual_button, self.capture_button, self.auto, self.clear_button,
-                  self.calibrate_button, self.factory_button, self.views_label):
-            row.addWidget(w)
-        row.addStretch(1)
-        prow = QHBoxLayout()
-        prow.addWidget(self.progress, 1)
-        prow.addWidget(self.cancel_button)
-        v = QVBoxLayout(self)
-        v.addWidget(self.head)
-        v.addWidget(self.note)
-        v.addLayout(row)
-        v.addLayout(prow)
-        v.addWidget(self.plots, 1)
-        v.addWidget(self.result_label)
+        _page_layout(self, (QLabel("Board"), self.board, self.virtual_button, self.capture_button, self.auto,
+                            self.clear_button, self.calibrate_button, self.factory_button, self.views_label),
+                     self.plots)
 
         self.virtual_button.clicked.connect(self.next_virtual_pose)
         self.capture_button.clicked.connect(self.capture)
@@ -680,23 +692,10 @@ class ProjectorCalibrationPage(_StepPage):
         self.rig_plot.setLabel("left", "z (mm)")
         self.rig_plot.invertY(True)
 
-        row = QHBoxLayout()
-        for w in (self.virtual_button, self.capture_button, self.drop_button, self.calibrate_button):
-            row.addWidget(w)
-        row.addStretch(1)
-        prow = QHBoxLayout()
-        prow.addWidget(self.progress, 1)
-        prow.addWidget(self.cancel_button)
         body = QHBoxLayout()
         body.addWidget(self.pose_list)
         body.addWidget(self.plots, 1)
-        v = QVBoxLayout(self)
-        v.addWidget(self.head)
-        v.addWidget(self.note)
-        v.addLayout(row)
-        v.addLayout(prow)
-        v.addLayout(body, 1)
-        v.addWidget(self.result_label)
+        _page_layout(self, (self.virtual_button, self.capture_button, self.drop_button, self.calibrate_button), body)
         self.virtual_button.clicked.connect(self.next_virtual_pose)
         self.capture_button.clicked.connect(self.capture)
         self.drop_button.clicked.connect(self.drop)
@@ -886,21 +885,7 @@ class ProjectionAreaPage(_StepPage):
                         "<span style='color:#0090b0'>footprint predicted from the calibration</span>, "
                         "<span style='color:#c040c0'>footprint on the fitted plane</span>, "
                         "<span style='color:#20a020'>correction rectangle</span>")
-        row = QHBoxLayout()
-        for w in (self.detect_button, self.accept_button, self.redo_button):
-            row.addWidget(w)
-        row.addStretch(1)
-        prow = QHBoxLayout()
-        prow.addWidget(self.progress, 1)
-        prow.addWidget(self.cancel_button)
-        v = QVBoxLayout(self)
-        v.addWidget(self.head)
-        v.addWidget(self.note)
-        v.addLayout(row)
-        v.addLayout(prow)
-        v.addWidget(self.plots, 1)
-        v.addWidget(legend)
-        v.addWidget(self.result_label)
+        _page_layout(self, (self.detect_button, self.accept_button, self.redo_button), self.plots, legend)
         self.detect_button.clicked.connect(self.detect)
         self.redo_button.clicked.connect(self.detect)
         self.accept_button.clicked.connect(self.accept)
