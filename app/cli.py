@@ -51,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     cli_surface.register(sub)
     from app import cli_refine
     cli_refine.register(sub)
+    from app import cli_serve
+    cli_serve.register(sub)
     return parser
 
 
@@ -154,6 +156,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "bench-refine":
         from app import cli_refine
         return cli_refine.dispatch(args)
+    if args.command == "serve":
+        from app import cli_serve
+        return cli_serve.run(args)
+    if args.command == "api-schema":
+        from app import cli_serve
+        return cli_serve.run_schema(args)
     parser.print_help()
     return 0
 

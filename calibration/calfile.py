@@ -44,6 +44,8 @@ class Calibration:
         reports: solver reports (RMS px, per-view figures, ...), JSON-ready.
         observations: raw observations (corner pixels per pose, ...), JSON-ready.
         projection_area: the detected projection area and plane (added by the area step).
+        robot_frame: the registered robot frame, ``{"version": 1, "T_plane_robot": 4x4, ...}``
+            (robot frame -> plane frame, mm; added by the robot API's registration), or None.
     """
 
     camera: CameraModel
@@ -56,6 +58,7 @@ class Calibration:
     reports: dict = field(default_factory=dict)
     observations: dict = field(default_factory=dict)
     projection_area: dict | None = None
+    robot_frame: dict | None = None
     created: str = ""
     app_version: str = ""
 
@@ -86,6 +89,7 @@ class Calibration:
             "reports": self.reports,
             "observations": self.observations,
             "projection_area": self.projection_area,
+            "robot_frame": self.robot_frame,
         }
 
 
@@ -161,6 +165,13 @@ def calibration_from_json(d: Any, path: str | Path = "<memory>") -> Calibration:
     device = d.get("device") or {}
     if not isinstance(device, dict):
         _fail(path, "device", "expected an object")
+    robot = d.get("robot_frame")
+    if robot is not None:
+        if not isinstance(robot, dict):
+            _fail(path, "robot_frame", "expected an object or null")
+        if not isinstance(robot.get("version", 1), int) or robot.get("version", 1) > 1:
+            _fail(path, "robot_frame.version", f"version {robot.get('version')!r} is newer than this app understands (1)")
+        _rigid(path, "robot_frame.T_plane_robot", robot.get("T_plane_robot"))
     return Calibration(
         camera=_camera(path, "camera", d["camera"]),
         projector=_camera(path, "projector", d["projector"]) if d.get("projector") is not None else None,
@@ -172,6 +183,7 @@ def calibration_from_json(d: Any, path: str | Path = "<memory>") -> Calibration:
         reports=d.get("reports") or {},
         observations=d.get("observations") or {},
         projection_area=d.get("projection_area"),
+        robot_frame=robot,
         created=str(d.get("created", "")),
         app_version=str(d.get("app_version", "")),
     )

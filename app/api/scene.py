@@ -1,0 +1,439 @@
+"""The robot scene: symbols by id with owners, time-to-live, blinking, heartbeats, and
+a background image; rendered to content pixels off the live loop.
+
+Everything a request asks for is checked and prepared (decoded images, robot frame
+to plane frame, colours) by :func:`prepare` *before* the scene changes, so a bad
+symbol in a scene replacement leaves the old scene whole. The scene is thread-safe
+(one lock) and bounded: at most ``LIMITS["symbols"]`` symbols, one background image
+of at most ``LIMITS["image_pixels"]``.
+
+Time is the caller's (``now``, seconds of a monotonic clock), so TTL, heartbeat and
+blink logic are tested without sleeping.
+
+Rendering (:meth:`RobotScene.render`): the background (image or black), the steady
+symbols (cached per scene version), then the blinking symbols whose phase is on.
+Every shape is rasterised only over its part inside the correction area (clipped),
+4x supersampled when that part is small and with OpenCV's anti-aliased fill when it
+is large, so the cost of one symbol is bounded by the content size whatever its
+coordinates.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import math
+import threading
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from app.api.schema import LIMITS, RequestError
+from app.content.render import ImageContent, _composite, load_symbol
+
+SS = 4
+SS_MAX_PIXELS = 1_000_000      # supersample shapes whose clipped box is at most this many content px
+
+
+def hex_to_bgr(color: str | None, default=(255, 255, 255)) -> tuple[int, int, int]:
+    if color is None:
+        return default
+    c = color.lstrip("#")
+    r, g, b = int(c[0:2], 16), int(c[2:4], 16), int(c[4:6], 16)
+    return (b, g, r)
+
+
+def decode_image(b64: str, max_bytes: int, what: str = "image") -> np.ndarray:
+    """A base64 PNG/JPEG as BGR uint8, refusing what is not an image or too large."""
+    try:
+        raw = base64.b64decode(b64, validate=True)
+    except (binascii.Error, ValueError):
+        raise RequestError(f"{what}: not valid base64", status=422) from None
+    if len(raw) > max_bytes:
+        raise RequestError(f"{what}: {len(raw)} bytes, more than the limit of {max_bytes}", status=413)
+    if not (raw.startswith(b"\x89PNG\r\n\x1a\n") or raw.startswith(b"\xff\xd8\xff")):
+        raise RequestError(f"{what}: not a PNG or JPEG file", status=422)
+    buf = np.frombuffer(raw, np.uint8)
+    # read the header first so a small file claiming a huge image is refused before decoding
+    ok, w, h = _image_size(raw)
+    if not ok or w * h > LIMITS["image_pixels"]:
+        raise RequestError(f"{what}: {w}x{h} px is more than the limit of {LIMITS['image_pixels']} pixels"
+                           if ok else f"{what}: cannot read its size", status=413 if ok else 422)
+    img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    if img is None or img.size == 0:
+        raise RequestError(f"{what}: cannot decode the image", status=422)
+    return img
+
+
+def _image_size(raw: bytes) -> tuple[bool, int, int]:
+    if raw[:8] == b"\x89PNG\r\n\x1a\n" and len(raw) >= 24 and raw[12:16] == b"IHDR":
+        return True, int.from_bytes(raw[16:20], "big"), int.from_bytes(raw[20:24], "big")
+    if raw[:3] == b"\xff\xd8\xff":
+        i = 2
+        while i + 9 < len(raw):
+            if raw[i] != 0xFF:
+                return False, 0, 0
+            marker = raw[i + 1]
+            seg = int.from_bytes(raw[i + 2:i + 4], "big")
+            if marker in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF):
+                return True, int.from_bytes(raw[i + 7:i + 9], "big"), int.from_bytes(raw[i + 5:i + 7], "big")
+            i += 2 + seg
+    return False, 0, 0
+
+
+# --- prepared symbols -----------------------------------------------------------------------
+
+@dataclass
+class Prepared:
+    """A checked symbol in plane-frame terms, ready to draw."""
+
+    kind: str
+    spec: dict                             # the request's symbol, as given (echoed back by GET)
+    center_mm: np.ndarray                  # (2,) plane frame
+    wh_mm: tuple[float, float]
+    rotation_deg: float
+    bgr: tuple[int, int, int]
+    points_mm: np.ndarray | None = None    # polygon, plane frame
+    image: np.ndarray | None = None
+    blink_hz: float = 0.0
+    ttl_s: float | None = None
+
+    @property
+    def tip_mm(self) -> np.ndarray:
+        """For an arrow: its tip (the box's +x edge centre) in the plane frame."""
+        a = math.radians(self.rotation_deg)
+        return self.center_mm + 0.5 * self.wh_mm[0] * np.array([math.cos(a), math.sin(a)])
+
+
+def prepare(spec: dict, T_plane_robot: np.ndarray | None = None) -> Prepared:
+    """Check and convert one schema-valid symbol (see :data:`app.api.schema.SYMBOL`)."""
+    kind = spec["kind"]
+    frame = spec.get("frame", "plane")
+    if frame == "robot" and T_plane_robot is None:
+        raise RequestError("frame 'robot' needs a registered robot frame (PUT /api/v1/robot-frame or register one)",
+                           status=409)
+    rot = float(spec.get("rotation_deg", 0.0))
+
+    def to_plane(pts):
+        # (x, y) or (x, y, z) each; a missing z is 0
+        P3 = np.array([list(p) + [0.0] * (3 - len(p)) for p in pts], np.float64)
+        if frame == "plane":
+            return P3[:, :2]         # a plane z (height) does not move what is drawn along the normal
+        return (P3 @ T_plane_robot[:3, :3].T + T_plane_robot[:3, 3])[:, :2]
+
+    if frame == "robot":
+        d = T_plane_robot[:3, :3] @ np.array([math.cos(math.radians(rot)), math.sin(math.radians(rot)), 0.0])
+        if math.hypot(d[0], d[1]) < 1e-6:
+            raise RequestError("rotation_deg: in the robot frame this direction is along the plane normal", status=422)
+        rot = math.degrees(math.atan2(d[1], d[0]))
+    s = spec.get("size_mm", 50.0 if kind != "text" else 20.0)
+    wh = (float(s), float(s)) if not isinstance(s, list) else (float(s[0]), float(s[1]))
+    points = None
+    if kind == "polygon":
+        points = to_plane(spec["points_mm"])
+        center = points.mean(axis=0)
+        span = points.max(axis=0) - points.min(axis=0)
+        wh = (float(span[0]), float(span[1]))
+    else:
+        center = to_plane([spec["position_mm"]])[0]
+    image = None
+    if kind == "image":
+        image = decode_image(spec["image_base64"], LIMITS["symbol_image_bytes"], "image_base64")
+        if not isinstance(s, list):          # width given: keep the image's aspect
+            wh = (wh[0], wh[0] * image.shape[0] / image.shape[1])
+    ttl = spec.get("ttl_s")
+    return Prepared(kind=kind, spec=spec, center_mm=np.asarray(center, np.float64), wh_mm=wh, rotation_deg=rot,
+                    bgr=hex_to_bgr(spec.get("color")), points_mm=points, image=image,
+                    blink_hz=float(spec.get("blink_hz", 0.0)), ttl_s=float(ttl) if ttl is not None else None)
+
+
+# --- drawing (clipped to the content) --------------------------------------------------------
+
+def _clip_box(pts_px: np.ndarray, w: int, h: int, pad: float = 2.0):
+    x0 = max(0, int(math.floor(pts_px[:, 0].min() - pad)))
+    y0 = max(0, int(math.floor(pts_px[:, 1].min() - pad)))
+    x1 = min(w, int(math.ceil(pts_px[:, 0].max() + pad)) + 1)
+    y1 = min(h, int(math.ceil(pts_px[:, 1].max() + pad)) + 1)
+    return (x0, y0, x1, y1) if x1 > x0 and y1 > y0 else None
+
+
+def _mask_polys(box, polys, thickness_px: float | None = None, closed: bool = True) -> np.ndarray:
+    """Float mask over ``box`` of ``polys`` [(op, (n, 2) content px)]: filled, or
+    stroked ``thickness_px`` wide; supersampled when the box is small."""
+    x0, y0, x1, y1 = box
+    w, h = x1 - x0, y1 - y0
+    ss = SS if w * h <= SS_MAX_PIXELS else 1
+    line = cv2.LINE_8 if ss > 1 else cv2.LINE_AA
+    m = np.zeros((h * ss, w * ss), np.uint8)
+    for op, p in polys:
+        q = ((p - [x0, y0]) + 0.5) * ss - 0.5
+        q = np.clip(np.round(q * 16), -2**26, 2**26).astype(np.int32)
+        if thickness_px is None:
+            cv2.fillPoly(m, [q], 255 if op == "fill" else 0, line, shift=4)
+        else:
+            cv2.polylines(m, [q], closed, 255, max(1, int(round(thickness_px * ss))), line, shift=4)
+    if ss > 1:
+        m = cv2.resize(m, (w, h), interpolation=cv2.INTER_AREA)
+    return m.astype(np.float32) * (1.0 / 255.0)
+
+
+def _rot(deg: float) -> np.ndarray:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return np.array([[c, -s], [s, c]])
+
+
+def draw(img: np.ndarray, grid, p: Prepared) -> None:
+    """Draw one prepared symbol onto the content image (BGR uint8, ``grid``'s size)."""
+    H, W = img.shape[:2]
+    sx, _ = grid.scale
+    if p.kind in ("arrow", "stop", "target", "outline"):
+        R = _rot(p.rotation_deg)
+        polys = [(layer["op"], grid.plane_to_px(np.asarray(layer["polygon"], np.float64) * p.wh_mm @ R.T
+                                                + p.center_mm))
+                 for layer in load_symbol(p.kind)["layers"]]
+        box = _clip_box(np.concatenate([q for _, q in polys]), W, H)
+        if box is not None:
+            _composite(img, _mask_polys(box, polys), box[0], box[1], p.bgr)
+    elif p.kind == "polygon":
+        q = grid.plane_to_px(p.points_mm)
+        filled = bool(p.spec.get("filled", False))
+        lw = float(p.spec.get("line_mm", 3.0)) * sx
+        box = _clip_box(q, W, H, pad=2.0 + lw)
+        if box is not None:
+            _composite(img, _mask_polys(box, [("fill", q)], None if filled else lw), box[0], box[1], p.bgr)
+    elif p.kind == "text":
+        _draw_text(img, grid, p)
+    elif p.kind == "image":
+        _draw_image(img, grid, p)
+
+
+def _affine_into(img, grid, src: np.ndarray, p: Prepared, src_box_wh, color=None) -> None:
+    """Warp ``src`` (its box ``src_box_wh`` px centred on ``p.center_mm``, ``p.wh_mm`` mm,
+    rotated) into the clipped part of the content, and composite it."""
+    H, W = img.shape[:2]
+    sx, sy = grid.scale
+    bw, bh = src_box_wh
+    # content px of source px: scale to mm, rotate (plane y up = content rows down), translate
+    a = math.radians(p.rotation_deg)
+    kx, ky = p.wh_mm[0] * sx / bw, p.wh_mm[1] * sy / bh
+    c, s = math.cos(a), math.sin(a)
+    A = np.array([[c * kx, s * ky], [-s * kx, c * ky]])
+    centre = grid.plane_to_px(p.center_mm)
+    half = np.array([(bw - 1) / 2.0, (bh - 1) / 2.0])
+    corners = (np.array([[0, 0], [bw, 0], [bw, bh], [0, bh]], np.float64) - half) @ A.T + centre
+    box = _clip_box(corners, W, H)
+    if box is None:
+        return
+    x0, y0, x1, y1 = box
+    M = np.hstack([A, (centre - [x0, y0] - A @ half)[:, None]])
+    size = (x1 - x0, y1 - y0)
+    if color is not None:         # src is a coverage mask
+        mask = cv2.warpAffine(src, M, size, flags=cv2.INTER_LINEAR).astype(np.float32) * (1.0 / 255.0)
+        _composite(img, mask, x0, y0, color)
+        return
+    warped = cv2.warpAffine(src, M, size, flags=cv2.INTER_LINEAR)
+    cover = cv2.warpAffine(np.full(src.shape[:2], 255, np.uint8), M, size, flags=cv2.INTER_LINEAR)
+    a_ = cover.astype(np.float32)[..., None] * (1.0 / 255.0)
+    roi = img[y0:y1, x0:x1]
+    roi[:] = (roi.astype(np.float32) * (1 - a_) + warped.astype(np.float32) * a_ + 0.5).astype(np.uint8)
+
+
+def _draw_text(img, grid, p: Prepared) -> None:
+    text = p.spec["text"]
+    sx, sy = grid.scale
+    cap_px = p.wh_mm[1] * sy
+    # the glyph canvas at up to 4x the content resolution, at most 96 px per cap height
+    canvas_cap = float(min(96.0, max(8.0, cap_px * SS)))
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    scale = canvas_cap / 22.0          # Hershey simplex cap height is about 22 px at scale 1
+    thick = max(1, int(round(scale * 2.2)))
+    (tw, th), base = cv2.getTextSize(text, font, scale, thick)
+    pad = thick + 2
+    canvas = np.zeros((th + base + 2 * pad, tw + 2 * pad), np.uint8)
+    cv2.putText(canvas, text, (pad, pad + th), font, scale, 255, thick, cv2.LINE_AA)
+    if canvas_cap > 1.5 * cap_px:      # shrinking: pre-reduce with area averaging (anti-aliased)
+        k = cap_px / canvas_cap * 1.5
+        nw, nh = max(1, int(round(canvas.shape[1] * k))), max(1, int(round(canvas.shape[0] * k)))
+        k = nh / canvas.shape[0]
+        canvas = cv2.resize(canvas, (nw, nh), interpolation=cv2.INTER_AREA)
+        canvas_cap *= k
+    ch, cw = canvas.shape
+    mm_per_canvas_px = p.wh_mm[1] / canvas_cap
+    q = Prepared(p.kind, p.spec, p.center_mm, (cw * mm_per_canvas_px, ch * mm_per_canvas_px), p.rotation_deg, p.bgr)
+    _affine_into(img, grid, canvas, q, (cw, ch), color=p.bgr)
+
+
+def _draw_image(img, grid, p: Prepared) -> None:
+    src = p.image
+    sx, sy = grid.scale
+    w_px, h_px = p.wh_mm[0] * sx, p.wh_mm[1] * sy
+    ih, iw = src.shape[:2]
+    if w_px < iw or h_px < ih:         # shrinking: area-average first, then a near-1:1 warp
+        src = cv2.resize(src, (max(1, int(round(min(iw, w_px)))), max(1, int(round(min(ih, h_px))))),
+                         interpolation=cv2.INTER_AREA)
+    _affine_into(img, grid, src, p, (src.shape[1], src.shape[0]))
+
+
+# --- the scene -----------------------------------------------------------------------------
+
+@dataclass
+class Entry:
+    prepared: Prepared
+    owner: str
+    expires_at: float | None
+
+
+@dataclass
+class RobotScene:
+    """See the module docstring. Events returned by :meth:`tick` are dicts ready to
+    send (``type`` plus details)."""
+
+    symbols: dict = field(default_factory=dict)           # id -> Entry
+    version: int = 0
+    image: ImageContent | None = None
+    heartbeats: dict = field(default_factory=dict)        # owner -> [timeout_s, last_seen]
+    T_plane_robot: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        self._lock = threading.RLock()
+        self._steady_cache = None                            # (version, size, image)
+        self.draw_errors: list[str] = []
+
+    # --- changes ---------------------------------------------------------------------------
+    def _bump(self) -> int:
+        self.version += 1
+        return self.version
+
+    def put(self, sid: str, spec: dict, owner: str, now: float) -> int:
+        p = prepare(spec, self.T_plane_robot)
+        with self._lock:
+            if sid not in self.symbols and len(self.symbols) >= LIMITS["symbols"]:
+                raise RequestError(f"the scene holds {LIMITS['symbols']} symbols already (the limit)", status=409)
+            self.symbols[sid] = Entry(p, owner, now + p.ttl_s if p.ttl_s is not None else None)
+            return self._bump()
+
+    def replace(self, specs: dict, owner: str, now: float) -> int:
+        """Replace every symbol at once; nothing changes unless all are valid."""
+        prepared = {}
+        for sid, spec in specs.items():
+            try:
+                prepared[sid] = prepare(spec, self.T_plane_robot)
+            except RequestError as exc:
+                raise RequestError(f"symbols.{sid}: {exc}", status=exc.status) from None
+        with self._lock:
+            self.symbols = {sid: Entry(p, owner, now + p.ttl_s if p.ttl_s is not None else None)
+                            for sid, p in prepared.items()}
+            return self._bump()
+
+    def delete(self, sid: str) -> int:
+        with self._lock:
+            if sid not in self.symbols:
+                raise RequestError(f"no symbol {sid!r}", status=404)
+            del self.symbols[sid]
+            return self._bump()
+
+    def clear(self) -> tuple[int, int]:
+        with self._lock:
+            n = len(self.symbols)
+            self.symbols = {}
+            self.image = None
+            return self._bump(), n
+
+    def set_image(self, image: np.ndarray | None, fit: str = "contain") -> int:
+        with self._lock:
+            self.image = ImageContent(image, fit) if image is not None else None
+            return self._bump()
+
+    def heartbeat(self, owner: str, now: float, timeout_s: float | None = None) -> None:
+        with self._lock:
+            if timeout_s is not None:
+                if timeout_s <= 0:
+                    self.heartbeats.pop(owner, None)
+                    return
+                self.heartbeats[owner] = [float(timeout_s), now]
+            elif owner in self.heartbeats:
+                self.heartbeats[owner][1] = now
+
+    def tick(self, now: float) -> list[dict]:
+        """Expire symbols past their TTL and clients past their heartbeat; the events."""
+        events = []
+        with self._lock:
+            gone = [sid for sid, e in self.symbols.items() if e.expires_at is not None and now >= e.expires_at]
+            for sid in gone:
+                events.append({"type": "symbol_expired", "id": sid, "owner": self.symbols[sid].owner,
+                               "reason": "ttl"})
+                del self.symbols[sid]
+            for owner, (timeout, seen) in list(self.heartbeats.items()):
+                if now - seen > timeout:
+                    del self.heartbeats[owner]
+                    ids = [sid for sid, e in self.symbols.items() if e.owner == owner]
+                    for sid in ids:
+                        del self.symbols[sid]
+                    events.append({"type": "client_lost", "client": owner, "removed": ids,
+                                   "reason": f"no heartbeat for {timeout:g} s"})
+            if gone or any(e["type"] == "client_lost" and e["removed"] for e in events):
+                self._bump()
+        return events
+
+    # --- reading -------------------------------------------------------------------------------
+    def specs(self) -> dict:
+        with self._lock:
+            return {sid: e.prepared.spec for sid, e in self.symbols.items()}
+
+    def get(self, sid: str) -> dict:
+        with self._lock:
+            if sid not in self.symbols:
+                raise RequestError(f"no symbol {sid!r}", status=404)
+            return self.symbols[sid].prepared.spec
+
+    def __len__(self) -> int:
+        return len(self.symbols)
+
+    def blink_key(self, now: float) -> tuple:
+        """Which blinking symbols are on at ``now`` (the render changes when this does)."""
+        with self._lock:
+            return tuple(sid for sid, e in self.symbols.items()
+                         if e.prepared.blink_hz > 0 and (now * e.prepared.blink_hz) % 1.0 < 0.5)
+
+    def has_blink(self) -> bool:
+        with self._lock:
+            return any(e.prepared.blink_hz > 0 for e in self.symbols.values())
+
+    def render(self, grid, now: float, base=None) -> np.ndarray:
+        """The content image: ``base`` content (or this scene's image, or black), the
+        steady symbols, then the blinking ones that are on at ``now``."""
+        with self._lock:
+            version = self.version
+            entries = list(self.symbols.items())
+            image = self.image
+        cache = self._steady_cache
+        if cache is not None and cache[0] == (version, grid.size_px, id(base)):
+            steady = cache[1]
+        else:
+            if image is not None:
+                steady = image.render(grid)
+            elif base is not None:
+                steady = np.ascontiguousarray(base.render(grid))
+            else:
+                w, h = grid.size_px
+                steady = np.zeros((h, w, 3), np.uint8)
+            for sid, e in entries:
+                if e.prepared.blink_hz == 0:
+                    self._draw_safe(steady, grid, sid, e)
+            self._steady_cache = ((version, grid.size_px, id(base)), steady)
+        blinking = [(sid, e) for sid, e in entries if e.prepared.blink_hz > 0
+                    and (now * e.prepared.blink_hz) % 1.0 < 0.5]
+        if not blinking:
+            return steady
+        out = steady.copy()
+        for sid, e in blinking:
+            self._draw_safe(out, grid, sid, e)
+        return out
+
+    def _draw_safe(self, img, grid, sid, e) -> None:
+        try:
+            draw(img, grid, e.prepared)
+        except Exception as exc:          # noqa: BLE001 - one bad symbol must not take the scene down
+            self.draw_errors.append(f"symbol {sid!r} could not be drawn: {type(exc).__name__}: {exc}")
+            del self.draw_errors[:-20]

@@ -1,0 +1,659 @@
+"""The robot API service: JSON over HTTP for commands, a WebSocket for events
+(aiohttp), over a :class:`ProjectionTarget` (the live pipeline).
+
+Safety, in the order a request meets it:
+
+1. body size: more than ``LIMITS["body_bytes"]`` -> 413 (aiohttp stops reading);
+2. auth: with a token set, ``Authorization: Bearer TOKEN`` compared in constant time
+   (:func:`hmac.compare_digest`); missing or wrong -> 401, nothing changes;
+3. rate limit: a token bucket per client (``X-Client-Id`` header, else its address)
+   -> 429 with ``Retry-After``;
+4. strict JSON (no NaN/Infinity, no duplicate keys) and the schema
+   (:mod:`app.api.schema`) -> 400 with the path of the offending value;
+5. the symbols are prepared (images decoded, robot frame applied) before the scene
+   changes; a scene replacement is all or nothing;
+6. the scene is rendered to a content image on a worker thread and handed to the
+   pipeline whole (:meth:`ProjectionTarget.set_content`): the live loop only swaps
+   an image, so no request can stall it or show it half a change.
+
+The service runs on its own thread with its own asyncio loop (:meth:`ApiService.start`),
+so the GUI and the headless ``omnisurface serve`` use it the same way.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import json
+import math
+import re
+import threading
+import time
+from collections import OrderedDict
+
+import numpy as np
+from aiohttp import WSMsgType, web
+
+from app.api.robot_frame import (MAX_REGISTRATION_RMS_MM, check_rigid, fit_rigid, from_record, mark_positions,
+                                 robot_frame_record)
+from app.api.scene import RobotScene, decode_image
+from app.api.schema import API_VERSION, ID_PATTERN, LIMITS, PREFIX, RequestError, openapi, parse_json, validate
+
+MAX_CLIENTS_TRACKED = 1024
+MAX_WEBSOCKETS = 32
+
+
+class SceneContent:
+    """A rendered scene as pipeline content: ``render`` returns the image (no work on
+    the live loop) and tells ``on_shown`` the first time the pipeline uses it."""
+
+    def __init__(self, image: np.ndarray, version: int, on_shown=None) -> None:
+        self.image = image
+        self.version = version
+        self._on_shown = on_shown
+        self._told = False
+
+    def render(self, grid) -> np.ndarray:
+        if not self._told and self._on_shown is not None:
+            self._told = True
+            self._on_shown(self.version)
+        return self.image
+
+
+class GatedOutput:
+    """A projector output that can be blanked: while blank it shows black."""
+
+    def __init__(self, projector) -> None:
+        self.projector = projector
+        self.size = tuple(projector.size)
+        self.blank = False
+        self._black = None
+
+    def _zeros(self):
+        w, h = self.size
+        if self._black is None:
+            self._black = np.zeros((h, w, 3), np.uint8)
+        return self._black
+
+    def set_blank(self, on: bool) -> None:
+        self.blank = bool(on)
+        if self.blank:
+            self.projector.show(self._zeros())
+
+    def show(self, image: np.ndarray) -> None:
+        self.projector.show(self._zeros() if self.blank else image)
+
+
+class ProjectionTarget:
+    """What the service drives: a :class:`app.live.LivePipeline` whose projector output
+    is a :class:`GatedOutput`. The GUI subclasses it for its own pipeline life cycle.
+
+    Attributes:
+        device: the camera's identity (JSON-ready) for the status.
+        base: content drawn under the robot's symbols (None: black).
+    """
+
+    def __init__(self, pipeline=None, gate: GatedOutput | None = None, device: dict | None = None,
+                 calib_path=None) -> None:
+        self.pipeline = pipeline
+        self.gate = gate
+        self.device = dict(device or {})
+        self.calib_path = calib_path
+        self.base = None
+        self.extra_faults: list[str] = []
+        self.shown_version: int | None = None
+        self.shown_since_frame: int | None = None
+
+    # the pipeline's geometry
+    @property
+    def grid(self):
+        return self.pipeline.grid if self.pipeline is not None else None
+
+    @property
+    def calibration(self):
+        return self.pipeline.cal if self.pipeline is not None else None
+
+    @property
+    def size_mm(self):
+        return tuple(self.pipeline.area.size_mm) if self.pipeline is not None else None
+
+    def frames(self) -> int | None:
+        return self.pipeline.frames if self.pipeline is not None else None
+
+    def set_content(self, content) -> int | None:
+        """Hand a content to the pipeline; the number of frames shown so far."""
+        if self.pipeline is None:
+            return None
+        content._on_shown = self._shown
+        self.pipeline.set_content(content)
+        return self.pipeline.frames
+
+    def _shown(self, version: int) -> None:
+        # called by the pipeline's worker right before the frame that first shows it
+        self.shown_version = version
+        self.shown_since_frame = self.pipeline.frames + 1
+
+    def set_blank(self, on: bool) -> None:
+        if self.gate is not None:
+            self.gate.set_blank(on)
+
+    @property
+    def blank(self) -> bool:
+        return bool(self.gate is not None and self.gate.blank)
+
+    def stats(self) -> dict:
+        return self.pipeline.stats() if self.pipeline is not None else {}
+
+    def faults(self) -> list[str]:
+        out = list(self.extra_faults)
+        if self.pipeline is None:
+            out.append("live projection is not running")
+        else:
+            s = self.pipeline.stats()
+            if not s.get("connected", True):
+                out.append(f"camera lost: {s.get('last_error') or 'disconnected'}")
+        return out
+
+    def surface_point(self, xy) -> np.ndarray:
+        """The surface point (plane frame, mm) under plane (x, y): the median height of
+        the live warp's surface samples within 6 mm, else z = 0."""
+        x, y = float(xy[0]), float(xy[1])
+        w = getattr(self.pipeline, "warper", None)
+        P = getattr(w, "coarse_plane", None)
+        if P is not None:
+            P = P.reshape(-1, 3)
+            d = np.hypot(P[:, 0] - x, P[:, 1] - y)
+            near = np.isfinite(d) & (d < 6.0)
+            if near.any():
+                return np.array([x, y, float(np.median(P[near, 2]))])
+        return np.array([x, y, 0.0])
+
+    def save_robot_frame(self, record: dict):
+        """Store the robot frame in the calibration (and its file, atomically, if any)."""
+        cal = self.calibration
+        if cal is None:
+            return None
+        cal.robot_frame = record
+        if self.calib_path is None:
+            return None
+        from calibration.calfile import save_calibration
+        return str(save_calibration(cal, self.calib_path))
+
+
+class _Bucket:
+    __slots__ = ("tokens", "t")
+
+    def __init__(self, burst: float, t: float) -> None:
+        self.tokens = burst
+        self.t = t
+
+
+def _err(status: int, message: str, where: str = "", headers=None) -> web.Response:
+    body = {"error": message}
+    if where:
+        body["where"] = where
+    return web.json_response(body, status=status, headers=headers)
+
+
+class ApiService:
+    """See the module docstring.
+
+    Args:
+        target: the :class:`ProjectionTarget`.
+        token: the bearer token required on every request (None: no auth, loopback only).
+        rate_per_s, burst: each client's token bucket.
+        clock: monotonic seconds (tests pass their own).
+    """
+
+    def __init__(self, target: ProjectionTarget, token: str | None = None, rate_per_s: float = 50.0,
+                 burst: float = 100.0, clock=time.monotonic, tick_s: float = 0.02) -> None:
+        self.target = target
+        self.token = token
+        self.rate, self.burst = float(rate_per_s), float(burst)
+        self.clock = clock
+        self.tick_s = tick_s
+        self.scene = RobotScene()
+        cal = target.calibration
+        if cal is not None and getattr(cal, "robot_frame", None):
+            self.scene.T_plane_robot = from_record(cal.robot_frame)
+        self.marks: np.ndarray | None = None         # (n, 3) plane frame, while registration runs
+        self._buckets: OrderedDict[str, _Bucket] = OrderedDict()
+        self._ws: set = set()
+        self._applied = -1
+        self._blink_key = ()
+        self._last_status = None
+        self.requests = 0
+        self.refused = 0
+        self.render_ms: list[float] = []
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+        self._runner = None
+        self._started = threading.Event()
+        self._start_error: BaseException | None = None
+        self.host = self.port = None
+
+    # --- the aiohttp application ---------------------------------------------------------------
+    def make_app(self) -> web.Application:
+        app = web.Application(client_max_size=LIMITS["body_bytes"], middlewares=[self._guard])
+        r = app.router
+        P = PREFIX
+        r.add_get(f"{P}/openapi.json", self.h_openapi)
+        r.add_get(f"{P}/status", self.h_status)
+        r.add_get(f"{P}/symbols", self.h_symbols)
+        r.add_get(f"{P}/symbols/{{symbol_id}}", self.h_symbol_get)
+        r.add_put(f"{P}/symbols/{{symbol_id}}", self.h_symbol_put)
+        r.add_delete(f"{P}/symbols/{{symbol_id}}", self.h_symbol_delete)
+        r.add_put(f"{P}/scene", self.h_scene_put)
+        r.add_delete(f"{P}/scene", self.h_scene_delete)
+        r.add_put(f"{P}/projector", self.h_projector)
+        r.add_put(f"{P}/image", self.h_image_put)
+        r.add_delete(f"{P}/image", self.h_image_delete)
+        r.add_post(f"{P}/heartbeat", self.h_heartbeat)
+        r.add_get(f"{P}/robot-frame", self.h_robot_get)
+        r.add_put(f"{P}/robot-frame", self.h_robot_put)
+        r.add_post(f"{P}/robot-frame/marks", self.h_marks)
+        r.add_post(f"{P}/robot-frame/register", self.h_register)
+        r.add_get(f"{P}/events", self.h_events)
+        app.on_startup.append(self._on_startup)
+        app.on_shutdown.append(self._on_shutdown)
+        return app
+
+    def client_id(self, request) -> str:
+        """The ``X-Client-Id`` header (checked), else ``addr:`` and the peer's address."""
+        cid = request.headers.get("X-Client-Id")
+        if cid is None:
+            return f"addr:{request.remote}"
+        if not _ID_RE.fullmatch(cid):
+            raise RequestError(f"X-Client-Id {cid[:80]!r}: 1-{LIMITS['id_chars']} of letters, digits, _ . : -",
+                               where="X-Client-Id")
+        return cid
+
+    def _rate_ok(self, cid: str) -> float:
+        """0 when allowed, else seconds until a request would be."""
+        now = self.clock()
+        b = self._buckets.get(cid)
+        if b is None:
+            b = self._buckets[cid] = _Bucket(self.burst, now)
+            while len(self._buckets) > MAX_CLIENTS_TRACKED:
+                self._buckets.popitem(last=False)
+        else:
+            self._buckets.move_to_end(cid)
+            b.tokens = min(self.burst, b.tokens + (now - b.t) * self.rate)
+            b.t = now
+        if b.tokens >= 1.0:
+            b.tokens -= 1.0
+            return 0.0
+        return (1.0 - b.tokens) / self.rate
+
+    @web.middleware
+    async def _guard(self, request, handler):
+        self.requests += 1
+        try:
+            if self.token is not None and not request.path.endswith("/openapi.json"):
+                auth = request.headers.get("Authorization", "")
+                given = auth[7:].strip() if auth[:7].lower() == "bearer " else ""
+                if not hmac.compare_digest(given.encode("utf-8", "replace"), self.token.encode()):
+                    self.refused += 1
+                    return _err(401, "missing or wrong bearer token", headers={"WWW-Authenticate": "Bearer"})
+            raw = request.headers.get("X-Client-Id")
+            cid = raw if raw is not None and _ID_RE.fullmatch(raw) else f"addr:{request.remote}"
+            wait = self._rate_ok(cid)
+            if wait > 0:
+                self.refused += 1
+                return _err(429, f"rate limit: {self.rate:g} requests/s (burst {self.burst:g}) per client",
+                            headers={"Retry-After": str(max(1, math.ceil(wait)))})
+            if raw is not None and cid != raw:
+                self.client_id(request)                   # raises: says what is wrong with it
+            self.scene.heartbeat(cid, self.clock())       # any request from a client keeps it alive
+            return await handler(request)
+        except RequestError as exc:
+            self.refused += 1
+            return _err(exc.status, str(exc), exc.where)
+        except web.HTTPException as exc:                  # 404, 405, 413 from aiohttp, as JSON
+            if exc.status < 400:
+                raise
+            self.refused += 1
+            keep = {k: v for k, v in exc.headers.items() if k.lower() in ("allow", "retry-after")}
+            return _err(exc.status, exc.reason or exc.text or "refused", headers=keep or None)
+
+    async def _body(self, request, schema: str):
+        if request.content_type != "application/json":
+            raise RequestError(f"Content-Type must be application/json, got {request.content_type!r}", status=415)
+        try:
+            raw = await request.read()
+        except web.HTTPRequestEntityTooLarge:
+            raise RequestError(f"body larger than {LIMITS['body_bytes']} bytes", status=413) from None
+        value = parse_json(raw)
+        validate(schema, value)
+        return value
+
+    def _sid(self, request) -> str:
+        sid = request.match_info["symbol_id"]
+        validate_id(sid)
+        return sid
+
+    # --- applying the scene ------------------------------------------------------------------
+    async def _apply(self, force: bool = False) -> int | None:
+        """Render the scene (worker thread) and hand it to the target; frames shown so far."""
+        async with self._apply_lock:
+            grid = self.target.grid
+            if grid is None:
+                return None
+            now = self.clock()
+            version, key = self.scene.version, self.scene.blink_key(now)
+            if not force and version == self._applied and key == self._blink_key:
+                return self.target.frames()
+            loop = asyncio.get_running_loop()
+            t0 = time.perf_counter()
+            img = await loop.run_in_executor(None, self.scene.render, grid, now, self.target.base)
+            self.render_ms.append(1000.0 * (time.perf_counter() - t0))
+            while self.scene.draw_errors:
+                await self._emit({"type": "fault", "fault": self.scene.draw_errors.pop(0)})
+            del self.render_ms[:-200]
+            self._applied, self._blink_key = version, key
+            frame = self.target.set_content(SceneContent(img, version))
+            await self._emit({"type": "scene", "version": version, "symbols": len(self.scene)})
+            return frame
+
+    def _ack(self, version: int, frame, **extra) -> web.Response:
+        return web.json_response({"ok": True, "version": version, "frame": frame, **extra})
+
+    async def _require_live(self):
+        if self.target.grid is None:
+            raise RequestError("no live projection: calibrate (with a projection area) and start live first",
+                               status=409)
+
+    # --- handlers ---------------------------------------------------------------------------
+    async def h_openapi(self, request):
+        return web.json_response(openapi())
+
+    def status(self) -> dict:
+        s = self.target.stats()
+        size = self.target.size_mm
+        return {
+            "calibrated": self.target.calibration is not None and size is not None,
+            "device": self.target.device,
+            "correction_area_mm": [float(v) for v in size] if size is not None else None,
+            "fps": s.get("fps"), "latency_ms": s.get("latency_ms"), "frames": int(s.get("frames") or 0),
+            "blank": self.target.blank, "symbols": len(self.scene), "content_version": self.scene.version,
+            "shown_version": self.target.shown_version, "shown_since_frame": self.target.shown_since_frame,
+            "robot_frame": self.scene.T_plane_robot is not None, "faults": self.target.faults(),
+            "api_version": API_VERSION,
+        }
+
+    async def h_status(self, request):
+        return web.json_response(self.status())
+
+    async def h_symbols(self, request):
+        return web.json_response({"symbols": self.scene.specs()})
+
+    async def h_symbol_get(self, request):
+        return web.json_response(self.scene.get(self._sid(request)))
+
+    async def h_symbol_put(self, request):
+        sid = self._sid(request)
+        spec = await self._body(request, "Symbol")
+        await self._require_live()
+        loop = asyncio.get_running_loop()
+        version = await loop.run_in_executor(None, self.scene.put, sid, spec, self.client_id(request), self.clock())
+        return self._ack(version, await self._apply(), id=sid)
+
+    async def h_symbol_delete(self, request):
+        version = self.scene.delete(self._sid(request))
+        return self._ack(version, await self._apply())
+
+    async def h_scene_put(self, request):
+        body = await self._body(request, "Scene")
+        for sid in body["symbols"]:
+            validate_id(sid)
+        await self._require_live()
+        loop = asyncio.get_running_loop()
+        version = await loop.run_in_executor(None, self.scene.replace, body["symbols"], self.client_id(request),
+                                             self.clock())
+        return self._ack(version, await self._apply())
+
+    async def h_scene_delete(self, request):
+        version, n = self.scene.clear()
+        self.marks = None
+        return self._ack(version, await self._apply(), removed=n)
+
+    async def h_projector(self, request):
+        body = await self._body(request, "Projector")
+        self.target.set_blank(body["blank"])
+        await self._emit({"type": "status", "blank": self.target.blank})
+        return self._ack(self.scene.version, self.target.frames())
+
+    async def h_image_put(self, request):
+        body = await self._body(request, "Image")
+        await self._require_live()
+        loop = asyncio.get_running_loop()
+        img = await loop.run_in_executor(None, decode_image, body["image_base64"], LIMITS["image_bytes"],
+                                         "image_base64")
+        version = self.scene.set_image(img, body.get("fit", "contain"))
+        return self._ack(version, await self._apply())
+
+    async def h_image_delete(self, request):
+        version = self.scene.set_image(None)
+        return self._ack(version, await self._apply())
+
+    async def h_heartbeat(self, request):
+        body = await self._body(request, "Heartbeat")
+        cid = self.client_id(request)
+        self.scene.heartbeat(cid, self.clock(), body.get("timeout_s"))
+        return self._ack(self.scene.version, self.target.frames(), id=cid)
+
+    async def h_robot_get(self, request):
+        cal = self.target.calibration
+        rec = getattr(cal, "robot_frame", None) if cal is not None else None
+        T = self.scene.T_plane_robot
+        return web.json_response({"T_plane_robot": T.tolist() if T is not None else None,
+                                  "rms_mm": (rec or {}).get("rms_mm")})
+
+    async def h_robot_put(self, request):
+        body = await self._body(request, "RobotFrame")
+        try:
+            T = check_rigid(body["T_plane_robot"])
+        except ValueError as exc:
+            raise RequestError(f"T_plane_robot: {exc}", status=422) from None
+        saved = await self._store_robot_frame(T, None, 0)
+        return self._ack(self.scene.version, self.target.frames(), **({"saved": saved} if saved else {}))
+
+    async def _store_robot_frame(self, T, residuals, touches):
+        self.scene.T_plane_robot = T
+        loop = asyncio.get_running_loop()
+        try:
+            return await loop.run_in_executor(None, self.target.save_robot_frame,
+                                              robot_frame_record(T, residuals, touches))
+        except OSError as exc:
+            raise RequestError(f"the robot frame is in use but could not be saved: {exc}", status=409) from None
+
+    async def h_marks(self, request):
+        body = await self._body(request, "Marks")
+        await self._require_live()
+        n = int(body.get("n", 4))
+        xy = mark_positions(self.target.size_mm, n)
+        self.marks = np.array([self.target.surface_point(p) for p in xy])
+        specs = {}
+        for i, (x, y) in enumerate(xy):
+            specs[f"mark:{i}"] = {"kind": "target", "position_mm": [x, y], "size_mm": 20.0, "color": "#ffffff"}
+            specs[f"mark:{i}:label"] = {"kind": "text", "text": str(i), "position_mm": [x + 18.0, y + 12.0],
+                                        "size_mm": 10.0, "color": "#ffff00"}
+        keep = {sid: s for sid, s in self.scene.specs().items() if not sid.startswith("mark:")}
+        version = self.scene.replace({**keep, **specs}, "marks", self.clock())
+        frame = await self._apply()
+        return web.json_response({"ok": True, "version": version, "frame": frame,
+                                  "marks": [[float(v) for v in m] for m in self.marks]})
+
+    async def h_register(self, request):
+        body = await self._body(request, "Registration")
+        if self.marks is None:
+            raise RequestError("no marks shown: POST /api/v1/robot-frame/marks first", status=409)
+        touches = body["touches"]
+        idx = [int(t["mark"]) for t in touches]     # JSON Schema counts 2.0 as an integer
+        if len(set(idx)) != len(idx):
+            raise RequestError("touches: each mark at most once", status=422)
+        if max(idx) >= len(self.marks):
+            raise RequestError(f"touches: mark {max(idx)} was not shown (0..{len(self.marks) - 1})", status=422)
+        P_robot = np.array([t["robot_mm"] for t in touches], np.float64)
+        try:
+            T, res = fit_rigid(P_robot, self.marks[idx])
+        except ValueError as exc:
+            raise RequestError(f"touches: {exc}", status=422) from None
+        rms = float(np.sqrt(np.mean(res ** 2)))
+        if rms > MAX_REGISTRATION_RMS_MM:
+            worst = int(np.argmax(res))
+            raise RequestError(f"the touches disagree with the marks by {rms:.1f} mm rms (mark {idx[worst]}: "
+                               f"{res[worst]:.1f} mm; limit {MAX_REGISTRATION_RMS_MM:g} mm): check the mark "
+                               "numbers and the tool offset", status=422)
+        saved = await self._store_robot_frame(T, res, len(touches))
+        self.marks = None
+        keep = {sid: s for sid, s in self.scene.specs().items() if not sid.startswith("mark:")}
+        version = self.scene.replace(keep, "marks", self.clock()) if len(keep) != len(self.scene) else \
+            self.scene.version
+        frame = await self._apply()
+        return web.json_response({"ok": True, "version": version, "frame": frame, "T_plane_robot": T.tolist(),
+                                  "rms_mm": rms, "residuals_mm": res.tolist(), "saved": saved})
+
+    async def h_events(self, request):
+        if len(self._ws) >= MAX_WEBSOCKETS:
+            raise RequestError(f"at most {MAX_WEBSOCKETS} event streams", status=429)
+        ws = web.WebSocketResponse(heartbeat=10.0, max_msg_size=4096)
+        if not ws.can_prepare(request).ok:
+            raise RequestError("GET /api/v1/events is a WebSocket: send an Upgrade request", status=400)
+        await ws.prepare(request)
+        self._ws.add(ws)
+        try:
+            await ws.send_str(json.dumps({"type": "hello", "status": self.status()}))
+            async for msg in ws:             # clients need not send; reading keeps pings answered
+                if msg.type == WSMsgType.ERROR:
+                    break
+        finally:
+            self._ws.discard(ws)
+        return ws
+
+    async def _emit(self, event: dict) -> None:
+        if not self._ws:
+            return
+        event = {"t": time.time(), **event}
+        text = json.dumps(event)
+        for ws in list(self._ws):
+            try:
+                await ws.send_str(text)
+            except (ConnectionError, RuntimeError):
+                self._ws.discard(ws)
+
+    # --- background: TTL, heartbeats, blink, status changes ------------------------------------
+    async def _ticker(self) -> None:
+        last_status = 0.0
+        while True:
+            await asyncio.sleep(self.tick_s)
+            try:
+                now = self.clock()
+                events = self.scene.tick(now)
+                if self.scene.version != self._applied or (self.scene.has_blink()
+                                                           and self.scene.blink_key(now) != self._blink_key):
+                    await self._apply()
+                for ev in events:                    # after the projector stopped showing them
+                    await self._emit(ev)
+                if now - last_status >= 0.5:
+                    last_status = now
+                    await self._status_events()
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:                  # never let the ticker die silently
+                await self._emit({"type": "fault", "fault": f"api internal error: {exc}"})
+
+    async def _status_events(self) -> None:
+        faults = self.target.faults()
+        key = (tuple(faults), self.target.blank, self.status()["calibrated"])
+        if key != self._last_status:
+            old = set(self._last_status[0]) if self._last_status else set()
+            for f in faults:
+                if f not in old:
+                    await self._emit({"type": "fault", "fault": f})
+            self._last_status = key
+            await self._emit({"type": "status", "status": self.status()})
+
+    async def _on_startup(self, app) -> None:
+        self._apply_lock = asyncio.Lock()
+        self._tick_task = asyncio.get_running_loop().create_task(self._ticker())
+
+    async def _on_shutdown(self, app) -> None:
+        self._tick_task.cancel()
+        for ws in list(self._ws):
+            await ws.close()
+
+    # --- running on a thread ---------------------------------------------------------------------
+    def start(self, host: str = "127.0.0.1", port: int = 8765, timeout_s: float = 10.0) -> str:
+        """Serve on a background thread; returns the base URL. Raises ``OSError`` when
+        the port cannot be bound (says which)."""
+        if self._thread is not None:
+            raise RuntimeError("the API service is already running")
+        self._started.clear()
+        self._thread = threading.Thread(target=self._serve, args=(host, port), name="robot-api", daemon=True)
+        self._thread.start()
+        if not self._started.wait(timeout_s):
+            raise TimeoutError("the API service did not start in time")
+        if self._start_error is not None:
+            self._thread = None
+            err, self._start_error = self._start_error, None
+            raise OSError(f"cannot serve the robot API on {host}:{port}: {err}") from err
+        return self.url
+
+    @property
+    def url(self) -> str:
+        h = self.host if ":" not in str(self.host) else f"[{self.host}]"
+        return f"http://{h}:{self.port}"
+
+    def _serve(self, host, port) -> None:
+        loop = asyncio.new_event_loop()
+        self._loop = loop
+        asyncio.set_event_loop(loop)
+
+        async def up():
+            self._runner = web.AppRunner(self.make_app(), access_log=None, handle_signals=False)
+            await self._runner.setup()
+            site = web.TCPSite(self._runner, host, port)
+            await site.start()
+            sock = site._server.sockets[0]
+            self.host, self.port = sock.getsockname()[:2]
+
+        try:
+            loop.run_until_complete(up())
+        except BaseException as exc:      # noqa: BLE001 - reported to start()
+            self._start_error = exc
+            self._started.set()
+            loop.run_until_complete(self._runner.cleanup()) if self._runner else None
+            loop.close()
+            return
+        self._started.set()
+        try:
+            loop.run_forever()
+        finally:
+            loop.run_until_complete(self._runner.cleanup())
+            loop.close()
+
+    def call(self, coro_fn, *args, timeout_s: float = 10.0):
+        """Run ``coro_fn(*args)`` on the service's loop from another thread."""
+        return asyncio.run_coroutine_threadsafe(coro_fn(*args), self._loop).result(timeout_s)
+
+    def refresh(self) -> None:
+        """Re-render and hand over the scene (e.g. the GUI's base content changed)."""
+        if self._loop is not None and self._loop.is_running():
+            self.call(self._apply, True)
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        if self._thread is None:
+            return
+        self._loop.call_soon_threadsafe(self._loop.stop)
+        self._thread.join(timeout_s)
+        self._thread = None
+
+
+_ID_RE = re.compile(ID_PATTERN)
+
+
+def validate_id(sid: str) -> None:
+    if not _ID_RE.fullmatch(sid):
+        raise RequestError(f"symbol id {sid[:80]!r}: 1-{LIMITS['id_chars']} of letters, digits, _ . : -",
+                           where="symbol_id")
