@@ -96,16 +96,26 @@ def run(args) -> int:
     if rig.projector is None:
         rig.source.close()
         return fail("a real camera projects through a screen: add --projector-screen INDEX|NAME (runs the GUI)")
+    from app.devices.open import calibration_device_warning
+    ident = getattr(rig.source, "identity", None)
+    warning = calibration_device_warning(cal, ident) if ident is not None else None
+    if warning:
+        print(f"omnisurface serve: warning: {warning}", file=sys.stderr, flush=True)
+    if tuple(cal.projector.size) != tuple(rig.projector.size):
+        rig.source.close()
+        return fail(f"the calibration's projector is {cal.projector.size[0]}x{cal.projector.size[1]} px, the "
+                    f"rig's {rig.projector.size[0]}x{rig.projector.size[1]} (a --sim-scale mismatch?)")
     gate = GatedOutput(rig.projector)
     try:
         pipeline = LivePipeline(rig.source, gate, cal, SymbolScene())   # black until a robot says more
     except (ValueError, RuntimeError) as exc:
         return fail(f"cannot start live projection: {exc}")
     device = {"kind": rig.kind, "message": rig.message}
-    ident = getattr(rig.source, "identity", None)
     if ident is not None:
         device.update(ident.to_json())
     target = ProjectionTarget(pipeline, gate, device=device, calib_path=args.calib)
+    if warning:
+        target.extra_faults.append(f"calibration: {warning}")
     service = ApiService(target, token=token, rate_per_s=args.rate, burst=2 * args.rate)
     pipeline.start()
     try:
