@@ -24,7 +24,11 @@ last good surface and either freezes the output (keeps the last image) or blanks
 ``freeze_surface`` stops updating the surface (the warp stays as it is) while content
 keeps updating. Only the part of the depth frame that the projector's rays can cross
 (between 250 mm and 2 m) is refined (``crop_depth``; ``surface_mm`` is that crop,
-``depth_roi`` its place in the frame).
+``depth_roi`` its place in the frame). ``last_frameset`` is the frame set it processed
+last (a viewer shows its colour frame without a second reader on the camera);
+:meth:`LivePipeline.set_view` changes the viewing model from the next frame on.
+:func:`plane_at_projector_px` maps a projector pixel through a warp's coarse map to
+the plane position the content there is drawn for.
 """
 
 from __future__ import annotations
@@ -36,7 +40,7 @@ from collections import deque
 import numpy as np
 
 from app.devices.base import DeviceDisconnected
-from app.warp import ContentGrid, make_warper, pick_step
+from app.warp import ContentGrid, Orthographic, make_warper, pick_step
 
 STAGES = ("refine_ms", "intersect_ms", "upsample_ms", "render_ms", "remap_ms", "show_ms", "total_ms")
 
@@ -91,6 +95,9 @@ class LivePipeline:
         self.last_error: str | None = None
         self.surface_mm: np.ndarray | None = None
         self.last_frame: np.ndarray | None = None
+        #: the frame set processed last (read it, never modify it: the worker replaces it)
+        self.last_frameset = None
+        self._view_pending = None
         self._out = None
         self._thread: threading.Thread | None = None
         self._reader: threading.Thread | None = None
@@ -124,13 +131,53 @@ class LivePipeline:
             t["render_ms"] = 0.0
         return self._content_img
 
+    # --- viewing model -----------------------------------------------------------------------
+    @property
+    def view(self):
+        """The warper's viewing model (:class:`~app.warp.Orthographic` for the paper's method)."""
+        return getattr(self.warper, "view", Orthographic())
+
+    def set_view(self, view) -> None:
+        """Use viewing model ``view`` (None = orthographic, or a :class:`~app.warp.Perspective`)
+        from the next frame on; on a frozen or held surface the warp is recomputed with it
+        at the next frame (frozen) or at once (device gone). The paper's method has no
+        viewing model: anything but orthographic raises ``ValueError``."""
+        view = view or Orthographic()
+        if self.warper.method != "geometric":
+            if not isinstance(view, Orthographic):
+                raise ValueError("the paper's method has no viewing model (it is orthographic by construction)")
+            return
+        with self._lock:
+            self._view_pending = view
+        if not self.connected and self.surface_mm is not None:
+            self._apply_view()
+            x0, y0 = self.depth_roi[:2]
+            self.warper.update(self.surface_mm, offset=(x0, y0))
+            self._render_and_show(time.perf_counter(), {})
+
+    def _apply_view(self) -> bool:
+        with self._lock:
+            view, self._view_pending = self._view_pending, None
+        if view is None:
+            return False
+        self.warper.view = view
+        return True
+
     # --- one frame ---------------------------------------------------------------------------
     def process(self, frames, t_arrival: float | None = None) -> np.ndarray:
         """Refine, warp, render and show one frame set; returns the projector image."""
         t_arrival = time.perf_counter() if t_arrival is None else t_arrival
         t: dict[str, float] = {}
         t0 = time.perf_counter()
-        if not self.freeze_surface or self.surface_mm is None:
+        self.last_frameset = frames
+        view_changed = self._apply_view()
+        if view_changed and self.freeze_surface and self.surface_mm is not None:
+            x0, y0 = self.depth_roi[:2]
+            self.warper.update(self.surface_mm, offset=(x0, y0))   # the held surface, seen the new way
+            t["refine_ms"] = 0.0
+            t["intersect_ms"] = self.warper.timings.get("intersect_ms", 0.0)
+            t["upsample_ms"] = self.warper.timings.get("upsample_ms", 0.0)
+        elif not self.freeze_surface or self.surface_mm is None:
             x0, y0, x1, y1 = self.depth_roi
             depth = frames.depth_mm
             if (x0, y0, x1, y1) != (0, 0, depth.shape[1], depth.shape[0]):
@@ -251,3 +298,41 @@ class LivePipeline:
                 "latency_ms": float(np.median(latency)) if latency else None,
                 "frames": self.frames, "dropped": self.dropped, "connected": self.connected,
                 "last_error": self.last_error, "method": self.warper.method}
+
+
+def plane_at_projector_px(coarse: np.ndarray, us: np.ndarray, vs: np.ndarray, grid: ContentGrid, u: float,
+                          v: float) -> tuple[float, float] | None:
+    """The plane position (x, y) mm whose content projector pixel (u, v) shows, or None
+    where it shows no content.
+
+    ``coarse`` (ny, nx, 2) is a warper's coarse map (content px at projector
+    positions ``us`` x ``vs``, a regular grid; ``OUTSIDE`` where nothing); the warp
+    upsamples it bilinearly to every projector pixel (``cv2.resize`` on the aligned
+    grid), so the same bilinear interpolation here gives the content coordinate the
+    final remap samples at (u, v), sub-pixel positions included. A pixel whose four
+    coarse neighbours are not all inside the content, or whose content coordinate
+    lies outside the content grid, shows no content (None). The content coordinate is
+    then converted with :meth:`ContentGrid.px_to_plane`: content drawn at that plane
+    position appears at (u, v) exactly, whatever the viewing model.
+    """
+    c = np.asarray(coarse)
+    if c.ndim != 3 or c.shape[2] != 2 or c.shape[:2] != (len(vs), len(us)):
+        raise ValueError(f"coarse map must be ({len(vs)}, {len(us)}, 2) for the given grid, got {c.shape}")
+    step_u = float(us[1] - us[0]) if len(us) > 1 else 1.0
+    step_v = float(vs[1] - vs[0]) if len(vs) > 1 else 1.0
+    fx, fy = (u - us[0]) / step_u, (v - vs[0]) / step_v
+    i0, j0 = int(np.floor(fx)), int(np.floor(fy))
+    if not (0 <= i0 < len(us) - 1 and 0 <= j0 < len(vs) - 1):
+        return None
+    q = c[j0:j0 + 2, i0:i0 + 2].astype(np.float64)
+    if np.any(q < -1.0e5):        # a neighbour sees no content (OUTSIDE)
+        return None
+    tx, ty = fx - i0, fy - j0
+    top = q[0, 0] * (1 - tx) + q[0, 1] * tx
+    bottom = q[1, 0] * (1 - tx) + q[1, 1] * tx
+    cu, cv = top * (1 - ty) + bottom * ty
+    gw, gh = grid.size_px
+    if not (-0.5 <= cu <= gw - 0.5 and -0.5 <= cv <= gh - 0.5):
+        return None
+    x, y = grid.px_to_plane(np.array([cu, cv]))
+    return float(x), float(y)

@@ -223,3 +223,65 @@ def test_demo_command_writes_its_pictures(tmp_path, capsys):
     # refuses to overwrite
     assert main(["demo", "--out", str(out), "--scale", "0.25", "--truth-calibration"]) == 2
     assert "overwrite" in capsys.readouterr().err
+
+
+def test_last_frameset_and_a_view_change_on_a_frozen_surface(setup):
+    from app.warp import Perspective
+
+    rig, cal, area = setup
+    live = LivePipeline(rig.camera, rig.projector, cal, GridContent(), area=area, freeze_surface=True)
+    assert live.last_frameset is None and type(live.view).__name__ == "Orthographic"
+    live.step()
+    fs = live.last_frameset
+    assert fs is not None and fs.color.shape == (rig.camera.color_model.size[1], rig.camera.color_model.size[0], 3)
+    live.step()
+    assert live.last_frameset.color_frame_number == fs.color_frame_number + 1
+    surface = live.surface_mm
+    ortho = live.warper.coarse.copy()
+    W, H = area.size_mm
+    eye = (W / 2, -300.0, 500.0)
+    live.set_view(Perspective(eye))
+    assert type(live.warper.view).__name__ == "Orthographic"   # from the next frame on
+    live.step()
+    assert live.warper.view == Perspective(eye) and live.surface_mm is surface   # frozen: not refined again
+    # the held surface seen from the eye: each node's content coordinate is where the line
+    # from the eye through its surface point meets z = 0 (by hand)
+    P = live.warper.coarse_plane.reshape(-1, 3)
+    c = live.warper.coarse.reshape(-1, 2).astype(np.float64)
+    ok = np.all(np.isfinite(P), axis=1) & (c[:, 0] > -1e5)
+    E = np.array(eye)
+    xy = E[:2] + (E[2] / (E[2] - P[ok, 2]))[:, None] * (P[ok, :2] - E[:2])
+    sx, sy = live.grid.scale
+    assert np.abs(c[ok] - np.stack([xy[:, 0] * sx - 0.5, (H - xy[:, 1]) * sy - 0.5], axis=1)).max() < 0.01
+    assert not np.array_equal(ortho, live.warper.coarse)
+    paper = LivePipeline(rig.camera, rig.projector, cal, GridContent(), area=area, method="paper")
+    with pytest.raises(ValueError, match="no viewing model"):
+        paper.set_view(Perspective(eye))
+    paper.set_view(None)  # orthographic: fine
+
+
+def test_plane_at_projector_px_follows_the_full_resolution_map(setup):
+    from app.live import plane_at_projector_px
+
+    rig, cal, area = setup
+    live = LivePipeline(rig.camera, rig.projector, cal, GridContent(), area=area)
+    live.step()
+    w = live.warper
+    full = w.full_map()
+    rng = np.random.default_rng(1)
+    gw, gh = live.grid.size_px
+    checked = 0
+    for u, v in rng.integers(0, [rig.projector.size[0], rig.projector.size[1]], size=(400, 2)):
+        c = full[v, u].astype(np.float64)
+        got = plane_at_projector_px(w.coarse, w.us, w.vs, live.grid, float(u), float(v))
+        inside = (c > 0).all() and c[0] < gw - 1 and c[1] < gh - 1
+        if inside and got is not None:
+            # the same content coordinate as the upsampled map, converted by hand to mm
+            sx, sy = live.grid.scale
+            assert np.hypot(got[0] - (c[0] + 0.5) / sx, got[1] - (area.size_mm[1] - (c[1] + 0.5) / sy)) < 1e-3
+            checked += 1
+        elif c[0] < -1e5:
+            assert got is None   # no content there
+    assert checked > 50
+    with pytest.raises(ValueError, match="coarse map"):
+        plane_at_projector_px(w.coarse[:-1], w.us, w.vs, live.grid, 10.0, 10.0)
