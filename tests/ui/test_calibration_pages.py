@@ -15,7 +15,6 @@ from calibration.camera import calibrate_camera
 from calibration.detect import Detection, board_object_points
 from ui.app import build_window
 from ui.calibration_pages import AUTO_STILL_FRAMES, camera_advice, project_points
-from ui_fixtures import no_leaked_widgets, settings  # noqa: F401
 
 SCALE = 0.25
 SPEC = BoardSpec.parse("chess:9x6:18")

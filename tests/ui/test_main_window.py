@@ -19,7 +19,6 @@ from calibration.calfile import load_calibration
 from ui.app import build_window
 from ui.devices_page import DEPTH_RANGE_MM
 from ui.workers import LagProbe
-from ui_fixtures import no_leaked_widgets, settings  # noqa: F401
 
 REPO = Path(__file__).resolve().parents[2]
 SCALE = 0.25

@@ -20,7 +20,6 @@ from PySide6.QtWidgets import QApplication
 
 from ui.controller import ProjectorTee, fit_1to1, grid_test_pattern
 from ui.projector_window import ProjectorWindow
-from ui_fixtures import no_leaked_widgets, settings  # noqa: F401
 
 REPO = Path(__file__).resolve().parents[2]
 CHECK = Path(__file__).with_name("projector_check.py")

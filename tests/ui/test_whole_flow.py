@@ -12,7 +12,6 @@ import pytest
 from PySide6.QtWidgets import QApplication
 
 from ui.app import build_window
-from ui_fixtures import no_leaked_widgets, settings  # noqa: F401
 
 SCALE = 0.5
 CAMERA_VIEWS = 8

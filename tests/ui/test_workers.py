@@ -8,7 +8,6 @@ from PySide6.QtCore import QThread
 from PySide6.QtWidgets import QApplication
 
 from ui.workers import LagProbe, Progress, Worker
-from ui_fixtures import no_leaked_widgets, settings  # noqa: F401
 
 
 def test_function_worker_returns_on_the_gui_thread(qtbot):
