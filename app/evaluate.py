@@ -124,6 +124,29 @@ def blob_centroids(warped: np.ndarray, full_map: np.ndarray, grid: ContentGrid, 
     return out
 
 
+def error_summary(targets_mm: np.ndarray, landed_mm: np.ndarray, size_mm: tuple[float, float],
+                  distance_mm: np.ndarray | None = None) -> dict:
+    """RMSE / mean / max / median of the distances between targets and landed points
+    (NaN = not found, left out), ``n`` found of ``n_requested``, ``error_pct`` (of the
+    area's diagonal) and, given the projector-to-landing distances, ``error_pct_of_distance``."""
+    err = np.linalg.norm(np.asarray(landed_mm) - np.asarray(targets_mm), axis=1)
+    ok = np.isfinite(err)
+    n_ok = int(ok.sum())
+    diag = math.hypot(*size_mm)
+    if n_ok:
+        e = err[ok]
+        rmse = float(np.sqrt(np.mean(e * e)))
+        dist = None if distance_mm is None else float(np.nanmean(distance_mm))
+        out = {"rmse_mm": rmse, "mean_mm": float(e.mean()), "max_mm": float(e.max()),
+               "median_mm": float(np.median(e)), "error_pct": 100.0 * rmse / diag,
+               "error_pct_of_distance": None if dist is None else 100.0 * rmse / dist}
+    else:
+        out = {"rmse_mm": None, "mean_mm": None, "max_mm": None, "median_mm": None, "error_pct": None,
+               "error_pct_of_distance": None}
+    out.update(n=n_ok, n_requested=int(len(err)), n_missed=int(len(err) - n_ok))
+    return out
+
+
 def evaluate(cal, surface, method: str = "geometric", points: int = 40, seed: int = 0, config=None,
              refine_frames: int = 8, aspect: float | None = None, view=None, px_per_mm: float = 5.0,
              refine_mode: str = "default", capture_view: bool = False, progress=None) -> EvalResult:
@@ -176,25 +199,9 @@ def evaluate(cal, surface, method: str = "geometric", points: int = 40, seed: in
         # (orthographic, the paper's measure) or along the line from the eye
         landed[found] = Pp[:, :2] if view is None else view.to_plane(Pp)
         dist[found] = np.linalg.norm(Pw - rig.config.T_world_proj[:3, 3], axis=1)
-    err = np.linalg.norm(landed - targets, axis=1)
-    ok = np.isfinite(err)
-    n_ok = int(ok.sum())
     W, H = area.size_mm
-    diag = math.hypot(W, H)
-    if n_ok:
-        e = err[ok]
-        rmse = float(np.sqrt(np.mean(e * e)))
-        summary_err = {"rmse_mm": rmse, "mean_mm": float(e.mean()), "max_mm": float(e.max()),
-                       "median_mm": float(np.median(e)), "error_pct": 100.0 * rmse / diag,
-                       "error_pct_of_distance": 100.0 * rmse / float(np.nanmean(dist))}
-    else:
-        summary_err = {"rmse_mm": None, "mean_mm": None, "max_mm": None, "median_mm": None, "error_pct": None,
-                       "error_pct_of_distance": None}
     summary = {
-        **summary_err,
-        "n": n_ok,
-        "n_requested": int(points),
-        "n_missed": int(points - n_ok),
+        **error_summary(targets, landed, area.size_mm, dist),
         "method": method,
         "view": "orthographic" if view is None else {"perspective_eye_mm": list(view.eye_mm)},
         "surface": rig.surface.name,
