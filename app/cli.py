@@ -162,6 +162,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "api-schema":
         from app import cli_serve
         return cli_serve.run_schema(args)
+    if args.command == "api-bench":
+        from app import cli_serve
+        return cli_serve.run_bench(args)
     parser.print_help()
     return 0
 

@@ -41,6 +41,18 @@ def register(sub) -> None:
     add_serve_args(p)
     s = sub.add_parser("api-schema", help="print (or write) the robot API's OpenAPI document")
     s.add_argument("--out", type=Path, default=None, metavar="FILE.json", help="write it here (atomically)")
+    b = sub.add_parser("api-bench", help="time the robot API on the virtual rig (render, PUT-to-shown, live loop)")
+    b.add_argument("--surface", default="wavy")
+    b.add_argument("--scale", type=float, default=1.0)
+    b.add_argument("--updates", type=int, default=40)
+    b.add_argument("--json", action="store_true")
+
+
+def run_bench(args) -> int:
+    from app.api.bench import run_api_bench
+    from app.cli import print_result
+    print_result(run_api_bench(args.surface, args.scale, args.updates), args.json, width=28)
+    return 0
 
 
 def run_schema(args) -> int:

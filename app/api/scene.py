@@ -30,10 +30,40 @@ import cv2
 import numpy as np
 
 from app.api.schema import LIMITS, RequestError
-from app.content.render import ImageContent, _composite, load_symbol
+from app.content.render import ImageContent, load_symbol
 
 SS = 4
-SS_MAX_PIXELS = 1_000_000      # supersample shapes whose clipped box is at most this many content px
+SS_MAX_PIXELS = 16_384         # supersample shapes whose clipped box is at most this many content px (128^2)
+#: a scene may cover the correction area at most this many times over (sum of the symbols'
+#: clipped boxes): the bound on the time one scene takes to draw
+DRAW_BUDGET_AREAS = 24.0
+
+
+def _composite(img: np.ndarray, mask: np.ndarray, x0: int, y0: int, color) -> None:
+    """Blend ``color`` into ``img`` through float ``mask`` (0..1) placed at (x0, y0) (in bounds)."""
+    h, w = mask.shape
+    roi = img[y0:y0 + h, x0:x0 + w]
+    solid = np.empty_like(roi)
+    solid[:] = color
+    roi[:] = cv2.blendLinear(roi, solid, 1.0 - mask, mask)
+
+
+def footprint_px(p: "Prepared", grid) -> float:
+    """Content pixels of the symbol's box clipped to the area: what drawing it costs."""
+    sx, sy = grid.scale
+    W, H = grid.size_px
+    if p.kind == "polygon":
+        lw = float(p.spec.get("line_mm", 3.0))
+        lo, hi = p.points_mm.min(axis=0) - lw, p.points_mm.max(axis=0) + lw
+    else:
+        w, h = p.wh_mm
+        if p.kind == "text":            # Hershey simplex: about 0.9 cap heights per character, 1.6 tall
+            w, h = 0.9 * h * len(p.spec["text"]) + 2 * h, 1.6 * h
+        r = 0.5 * math.hypot(w, h)
+        lo, hi = p.center_mm - r, p.center_mm + r
+    x0, x1 = np.clip([lo[0] * sx, hi[0] * sx], 0, W)
+    y0, y1 = np.clip([lo[1] * sy, hi[1] * sy], 0, H)
+    return float((x1 - x0) * (y1 - y0))
 
 
 def hex_to_bgr(color: str | None, default=(255, 255, 255)) -> tuple[int, int, int]:
@@ -234,9 +264,9 @@ def _affine_into(img, grid, src: np.ndarray, p: Prepared, src_box_wh, color=None
         return
     warped = cv2.warpAffine(src, M, size, flags=cv2.INTER_LINEAR)
     cover = cv2.warpAffine(np.full(src.shape[:2], 255, np.uint8), M, size, flags=cv2.INTER_LINEAR)
-    a_ = cover.astype(np.float32)[..., None] * (1.0 / 255.0)
     roi = img[y0:y1, x0:x1]
-    roi[:] = (roi.astype(np.float32) * (1 - a_) + warped.astype(np.float32) * a_ + 0.5).astype(np.uint8)
+    a_ = cover.astype(np.float32) * (1.0 / 255.0)
+    roi[:] = cv2.blendLinear(roi, warped, 1.0 - a_, a_)
 
 
 def _draw_text(img, grid, p: Prepared) -> None:
@@ -294,6 +324,7 @@ class RobotScene:
     image: ImageContent | None = None
     heartbeats: dict = field(default_factory=dict)        # owner -> [timeout_s, last_seen]
     T_plane_robot: np.ndarray | None = None
+    grid: object | None = None                             # the content grid, for the drawing budget
 
     def __post_init__(self) -> None:
         self._lock = threading.RLock()
@@ -305,11 +336,21 @@ class RobotScene:
         self.version += 1
         return self.version
 
+    def _check_budget(self, entries) -> None:
+        if self.grid is None:
+            return
+        W, H = self.grid.size_px
+        cost = sum(footprint_px(p, self.grid) for p in entries) / float(W * H)
+        if cost > DRAW_BUDGET_AREAS:
+            raise RequestError(f"the scene would cover the correction area {cost:.1f} times over (limit "
+                               f"{DRAW_BUDGET_AREAS:g}): use fewer or smaller symbols", status=409)
+
     def put(self, sid: str, spec: dict, owner: str, now: float) -> int:
         p = prepare(spec, self.T_plane_robot)
         with self._lock:
             if sid not in self.symbols and len(self.symbols) >= LIMITS["symbols"]:
                 raise RequestError(f"the scene holds {LIMITS['symbols']} symbols already (the limit)", status=409)
+            self._check_budget([e.prepared for k, e in self.symbols.items() if k != sid] + [p])
             self.symbols[sid] = Entry(p, owner, now + p.ttl_s if p.ttl_s is not None else None)
             return self._bump()
 
@@ -321,6 +362,7 @@ class RobotScene:
                 prepared[sid] = prepare(spec, self.T_plane_robot)
             except RequestError as exc:
                 raise RequestError(f"symbols.{sid}: {exc}", status=exc.status) from None
+        self._check_budget(list(prepared.values()))
         with self._lock:
             self.symbols = {sid: Entry(p, owner, now + p.ttl_s if p.ttl_s is not None else None)
                             for sid, p in prepared.items()}

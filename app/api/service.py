@@ -84,6 +84,47 @@ class GatedOutput:
         self.projector.show(self._zeros() if self.blank else image)
 
 
+class SurfaceShiftWatch:
+    """Says when the calibration may have been bumped: the surface, as the calibration
+    maps it into the plane frame, has moved along the normal by more than ``mm``
+    over most of the correction area (median over the live warp's samples) compared
+    with the first frames, for ``hold_s``. An object entering moves only part of the
+    area, so the median stays; a camera knocked by a degree moves all of it. A bumped
+    projector does not change the depth and is not seen here (the area step's
+    cross-check finds it)."""
+
+    def __init__(self, mm: float = 5.0, hold_s: float = 1.0, ref_frames: int = 10) -> None:
+        self.mm, self.hold_s, self.ref_frames = mm, hold_s, ref_frames
+        self._ref = None
+        self._acc = []
+        self._since = None
+        self.shift_mm = 0.0
+
+    def update(self, coarse_plane, size_mm, now: float) -> str | None:
+        if coarse_plane is None:
+            return None
+        W, H = size_mm
+        P = coarse_plane.reshape(-1, 3)
+        if self._ref is None:
+            self._acc.append(P[:, 2].copy())
+            if len(self._acc) >= self.ref_frames:
+                self._ref = np.nanmedian(np.stack(self._acc), axis=0)
+                self._inside = (np.isfinite(self._ref) & (P[:, 0] >= 0) & (P[:, 0] <= W) & (P[:, 1] >= 0)
+                                & (P[:, 1] <= H))
+            return None
+        d = np.abs(P[self._inside, 2] - self._ref[self._inside])
+        d = d[np.isfinite(d)]
+        self.shift_mm = float(np.median(d)) if d.size else 0.0
+        if self.shift_mm <= self.mm:
+            self._since = None
+            return None
+        self._since = now if self._since is None else self._since
+        if now - self._since < self.hold_s:
+            return None
+        return (f"calibration may have been bumped: the surface moved {self.shift_mm:.0f} mm across most of the "
+                "area since live started (re-run the projection area step, or recalibrate)")
+
+
 class ProjectionTarget:
     """What the service drives: a :class:`app.live.LivePipeline` whose projector output
     is a :class:`GatedOutput`. The GUI subclasses it for its own pipeline life cycle.
@@ -103,6 +144,9 @@ class ProjectionTarget:
         self.extra_faults: list[str] = []
         self.shown_version: int | None = None
         self.shown_since_frame: int | None = None
+        self.bump_watch = SurfaceShiftWatch()
+        self._bump_fault: str | None = None
+        self._bump_frame = -1
 
     # the pipeline's geometry
     @property
@@ -152,6 +196,14 @@ class ProjectionTarget:
             s = self.pipeline.stats()
             if not s.get("connected", True):
                 out.append(f"camera lost: {s.get('last_error') or 'disconnected'}")
+            frames = self.pipeline.frames
+            if frames != self._bump_frame:          # once per new frame
+                self._bump_frame = frames
+                w = getattr(self.pipeline, "warper", None)
+                self._bump_fault = self.bump_watch.update(getattr(w, "coarse_plane", None), self.size_mm,
+                                                          time.monotonic())
+            if self._bump_fault:
+                out.append(self._bump_fault)
         return out
 
     def surface_point(self, xy) -> np.ndarray:
@@ -212,7 +264,7 @@ class ApiService:
         self.rate, self.burst = float(rate_per_s), float(burst)
         self.clock = clock
         self.tick_s = tick_s
-        self.scene = RobotScene()
+        self.scene = RobotScene(grid=target.grid)
         cal = target.calibration
         if cal is not None and getattr(cal, "robot_frame", None):
             self.scene.T_plane_robot = from_record(cal.robot_frame)
@@ -339,6 +391,7 @@ class ApiService:
             grid = self.target.grid
             if grid is None:
                 return None
+            self.scene.grid = grid
             now = self.clock()
             version, key = self.scene.version, self.scene.blink_key(now)
             if not force and version == self._applied and key == self._blink_key:

@@ -167,3 +167,17 @@ def test_fit_rigid_recovers_a_known_transform_and_refuses_a_line():
     check_rigid(Tf)
     with pytest.raises(ValueError, match="line"):
         fit_rigid(robot[:3] * [1, 0, 0], np.c_[np.arange(3) * 50.0, np.zeros((3, 2))])
+
+
+def test_a_scene_too_heavy_to_draw_is_refused_whole():
+    s = RobotScene(grid=GRID)
+    heavy = {f"t{i}": {"kind": "text", "text": "W" * 200, "position_mm": [150, 100], "size_mm": 500}
+             for i in range(40)}
+    with pytest.raises(RequestError, match="times over") as e:
+        s.replace(heavy, "r", 0.0)
+    assert e.value.status == 409 and len(s) == 0
+    from app.api.scene import DRAW_BUDGET_AREAS
+    for i in range(int(DRAW_BUDGET_AREAS)):           # as many area-filling symbols as the budget says fit
+        s.put(f"big{i}", {"kind": "stop", "position_mm": [150, 100], "size_mm": 5000}, "r", 0.0)
+    with pytest.raises(RequestError, match="times over"):
+        s.put("one-more", {"kind": "stop", "position_mm": [150, 100], "size_mm": 5000}, "r", 0.0)

@@ -266,3 +266,22 @@ def test_port_in_use_is_a_clear_error(service):
     other = ApiService(svc.target)
     with pytest.raises(OSError, match=f"cannot serve the robot API on 127.0.0.1:{svc.port}"):
         other.start("127.0.0.1", svc.port)
+
+
+def test_a_bumped_camera_is_a_fault_an_object_is_not(monkeypatch):
+    from app.api.service import SurfaceShiftWatch
+
+    w = SurfaceShiftWatch(mm=5.0, hold_s=0.5, ref_frames=3)
+    ys, xs = np.mgrid[0:200:10, 0:300:10]
+    flat = np.dstack([xs, ys, np.zeros_like(xs)]).astype(float)
+    for t in range(3):
+        assert w.update(flat, (300, 200), t * 0.03) is None
+    box = flat.copy()
+    box[5:12, 5:15, 2] = 80.0                      # an 80 mm object over a fifth of the area
+    assert w.update(box, (300, 200), 1.0) is None and w.update(box, (300, 200), 3.0) is None
+    tilted = flat.copy()
+    tilted[..., 2] = 0.1 * (xs - 150)              # a knocked camera: the plane seen tilted by ~6 degrees
+    assert w.update(tilted, (300, 200), 4.0) is None            # not yet held for 0.5 s
+    msg = w.update(tilted, (300, 200), 4.6)
+    assert msg and "bumped" in msg and w.shift_mm > 5
+    assert w.update(flat, (300, 200), 5.0) is None               # back: cleared
