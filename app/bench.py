@@ -9,6 +9,13 @@ timed as part of refine) to the part the projector's rays can cross between 250 
 and 2 m (``--full-depth`` refines all of it). Resident memory is read at the
 start (after warm-up) and at the end of the run. Depth frames cycle through a bank
 of noisy frames rendered once.
+
+Stages (medians; per frame they add up to ``frame_ms``): ``refine_ms`` (crop +
+refinement), ``intersect_ms`` (the warp's ``update``: rays -> surface -> content
+coordinates on the coarse grid), ``upsample_ms`` and ``remap_ms`` (the warp's
+``apply``: the fixed-point maps are made strip by strip and each strip is remapped at
+once, the strips shared by two threads; ``upsample_ms`` is the calling thread's time
+making maps, ``remap_ms`` the rest of ``apply``).
 """
 
 from __future__ import annotations
@@ -89,10 +96,13 @@ def run_bench(frames: int = 10000, surface: str = "wavy", method: str = "geometr
         t4 = pc()
         frame_ms[i] = 1000 * (t3 - t0)
         floor_ms[i] = 1000 * (t4 - t3)
+        # the stages add up to the frame: the upsampling is timed inside apply (made strip
+        # by strip, each strip remapped at once), the rest of apply is the remap
+        up = warper.timings.get("upsample_ms", 0.0)
         stage["refine_ms"][i] = 1000 * (t1 - t0)
-        stage["intersect_ms"][i] = warper.timings.get("intersect_ms", 0.0)
-        stage["upsample_ms"][i] = warper.timings.get("upsample_ms", 0.0)
-        stage["remap_ms"][i] = 1000 * (t3 - t2)
+        stage["intersect_ms"][i] = 1000 * (t2 - t1)
+        stage["upsample_ms"][i] = up
+        stage["remap_ms"][i] = 1000 * (t3 - t2) - up
         if progress and frames >= 1000 and (i + 1) % 1000 == 0:
             say(f"  {i + 1} frames, median {np.median(frame_ms[:i + 1]):.2f} ms, RSS {_rss_mb():.1f} MB")
     rss1 = _rss_mb()

@@ -176,7 +176,6 @@ class LivePipeline:
             self.warper.update(self.surface_mm, offset=(x0, y0))   # the held surface, seen the new way
             t["refine_ms"] = 0.0
             t["intersect_ms"] = self.warper.timings.get("intersect_ms", 0.0)
-            t["upsample_ms"] = self.warper.timings.get("upsample_ms", 0.0)
         elif not self.freeze_surface or self.surface_mm is None:
             x0, y0, x1, y1 = self.depth_roi
             depth = frames.depth_mm
@@ -186,7 +185,6 @@ class LivePipeline:
             t["refine_ms"] = 1000.0 * (time.perf_counter() - t0)
             self.warper.update(self.surface_mm, offset=(x0, y0))
             t["intersect_ms"] = self.warper.timings.get("intersect_ms", 0.0)
-            t["upsample_ms"] = self.warper.timings.get("upsample_ms", 0.0)
         else:
             t["refine_ms"] = t["intersect_ms"] = t["upsample_ms"] = 0.0
         self.connected = True
@@ -200,7 +198,10 @@ class LivePipeline:
         t2 = time.perf_counter()
         self.projector.show(self._out)
         t3 = time.perf_counter()
-        t["remap_ms"] = 1000.0 * (t2 - t1)
+        # a new warp's fixed-point maps are made inside apply, strip by strip with the remap
+        up = self.warper.timings.get("upsample_ms", 0.0)
+        t["upsample_ms"] = up
+        t["remap_ms"] = 1000.0 * (t2 - t1) - up
         t["show_ms"] = 1000.0 * (t3 - t2)
         t["total_ms"] = 1000.0 * (t3 - t0)
         with self._stats_lock:

@@ -13,8 +13,10 @@ Geometric method (default), per depth frame:
    eye position in the plane frame);
 3. upsample the coarse map to every projector pixel (``cv2.resize``, bilinear,
    aligned so coarse samples sit at the centres of ``step x step`` blocks), convert
-   it to fixed-point maps (``cv2.convertMaps``) and resample the content with one
-   ``cv2.remap``; outside the content (the correction area) the projector shows black.
+   it to fixed-point maps (``cv2.convertMaps``) and resample the content with
+   ``cv2.remap``, strip by strip (each strip's maps are remapped while still in the
+   cache; see :class:`_MapBase`); outside the content (the correction area) the
+   projector shows black.
 
 The paper's method (``method="paper"``) is :class:`PaperWarper`.
 """
@@ -22,9 +24,10 @@ The paper's method (``method="paper"``) is :class:`PaperWarper`.
 from __future__ import annotations
 
 
-from dataclasses import dataclass
-
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -33,6 +36,18 @@ from app.warp.geometry import invert_T, pixel_rays, project, transform
 from app.warp.intersect import DepthMapSurface, intersect_rays
 
 OUTSIDE = -1.0e6   # map value of projector pixels that show nothing (far outside any content)
+
+_POOL = None
+_POOL_LOCK = threading.Lock()
+
+
+def _strip_pool(n: int) -> ThreadPoolExecutor:
+    """Helper threads for the strips of :meth:`_MapBase.apply` (``n - 1`` of them, shared)."""
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None or _POOL._max_workers < n - 1:
+            _POOL = ThreadPoolExecutor(max_workers=max(1, n - 1), thread_name_prefix="warp-strips")
+        return _POOL
 
 
 @dataclass(frozen=True)
@@ -100,8 +115,34 @@ def _coarse_grid(size: tuple[int, int], step: int):
     return us, vs, (w % step == 0 and h % step == 0)
 
 
+class _Warp:
+    """One frame's warp as :meth:`_MapBase.update` leaves it (never modified after):
+    the padded coarse crop ``sub`` and the projector pixels ``crop`` = (x0, x1, y0, y1)
+    it covers (empty when no content can show)."""
+
+    __slots__ = ("sub", "crop")
+
+    def __init__(self, sub, crop) -> None:
+        self.sub = sub
+        self.crop = crop
+
+
 class _MapBase:
-    """Shared machinery: the coarse map -> fixed-point full-resolution maps -> remap."""
+    """Shared machinery: the coarse map -> fixed-point full-resolution maps -> remap.
+
+    :meth:`update` (per subclass) computes the coarse map; the fixed-point maps of
+    the projector pixels that can show content are made from it by the next
+    :meth:`apply`, strip by strip, each strip resampled (``cv2.remap``) right after
+    its maps are made, while they are still in the cache (``cv2.resize`` of the strip's
+    coarse rows, ``cv2.convertMaps`` into the kept maps); a later :meth:`apply` with
+    the same map only remaps. The float map of the whole frame is never built on this
+    path (:meth:`full_map` makes it on demand). ``update`` and ``apply`` may run on two
+    threads (one updating, the other applying): ``apply`` uses the warp of the last
+    finished ``update``.
+    """
+
+    #: coarse cells per strip of the fused upsample + remap (48 projector rows at step 24)
+    strip_cells = 2
 
     def __init__(self, cal, area, grid: ContentGrid, step: int = 8) -> None:
         if cal.depth is None:
@@ -123,51 +164,160 @@ class _MapBase:
         self.T_depth_proj = invert_T(cal.T_color_depth) @ invert_T(cal.T_proj_color)
         self.coarse = None          # (ny, nx, 2) float32 content px, OUTSIDE where nothing
         self.coarse_plane = None    # (ny, nx, 3) surface points in the plane frame (NaN on a miss)
-        self.map1 = self.map2 = None       # fixed-point maps of the cropped part (see _finish)
-        self._crop = (0, 0, 0, 0)          # projector pixels x0:x1, y0:y1 that can show content
-        self._crop_map = None
-        self._full_cache = None
-        #: time of the last update's stages (ms): ``intersect_ms`` (surface -> coarse map), ``upsample_ms``
+        self._warp: _Warp | None = None    # the last update's warp
+        self._maps_of: _Warp | None = None  # the warp the kept fixed-point maps belong to
+        self._map1 = self._map2 = None      # fixed-point maps of the warp's crop
+        self._strip_bufs: dict[int, np.ndarray] = {}   # scratch per strip thread
+        #: threads that share the strips (None: 2, or 1 where OpenCV runs on one thread)
+        self.threads: int | None = None
+        self._full_cache = None            # (warp, full float map)
+        #: time of the last update's and apply's stages (ms): ``intersect_ms`` (surface ->
+        #: coarse map, in update), ``upsample_ms`` (coarse -> fixed-point maps) and
+        #: ``remap_ms`` (the resample), both in the apply that makes the maps
         self.timings: dict[str, float] = {}
 
+    @property
+    def _crop(self) -> tuple[int, int, int, int]:
+        """Projector pixels x0:x1, y0:y1 that can show content (the last update's)."""
+        return self._warp.crop if self._warp is not None else (0, 0, 0, 0)
+
     def _finish(self, content_px: np.ndarray) -> None:
-        t0 = time.perf_counter()
         ny, nx = len(self.vs), len(self.us)
         c = np.where(np.isfinite(content_px), content_px, OUTSIDE).astype(np.float32).reshape(ny, nx, 2)
         self.coarse = c
         w, h = self.proj_size
-        self._full_cache = None
-        if self._aligned:
-            # only the projector pixels whose coarse neighbours can see the content are
-            # resampled (the rest is black): nodes two beyond the last one inside the
-            # content, one of them as a margin so the values equal the full upsampling
-            s = self.step
-            gw, gh = self.grid.size_px
-            inside = (c[..., 0] > -2) & (c[..., 0] < gw + 1) & (c[..., 1] > -2) & (c[..., 1] < gh + 1)
-            if not inside.any():
-                self._crop = (0, 0, 0, 0)
-                self.map1 = self.map2 = np.zeros((0, 0, 2), np.int16)
-                self.timings["upsample_ms"] = 1000.0 * (time.perf_counter() - t0)
-                return
-            rows, cols = np.nonzero(inside.any(axis=1))[0], np.nonzero(inside.any(axis=0))[0]
-            a, b = max(cols[0] - 2, 0), min(cols[-1] + 3, nx)
-            ia, ib = max(rows[0] - 2, 0), min(rows[-1] + 3, ny)
-            sub = cv2.resize(np.ascontiguousarray(c[ia:ib, a:b]), ((b - a) * s, (ib - ia) * s),
-                             interpolation=cv2.INTER_LINEAR)
-            x0, x1 = a * s, min((b - 2) * s, w)
-            y0, y1 = ia * s, min((ib - 2) * s, h)
-            self._crop = (x0, x1, y0, y1)
-            self._crop_map = sub[s:s + (y1 - y0), s:s + (x1 - x0)]
+        if not self._aligned:
+            self._warp = _Warp(c, (0, w, 0, h))
+            return
+        # only the projector pixels whose coarse neighbours can see the content are
+        # resampled (the rest is black): nodes two beyond the last one inside the
+        # content, one of them as a margin so the values equal the full upsampling
+        s = self.step
+        gw, gh = self.grid.size_px
+        inside = (c[..., 0] > -2) & (c[..., 0] < gw + 1) & (c[..., 1] > -2) & (c[..., 1] < gh + 1)
+        if not inside.any():
+            self._warp = _Warp(c[:0, :0], (0, 0, 0, 0))
+            return
+        rows, cols = np.nonzero(inside.any(axis=1))[0], np.nonzero(inside.any(axis=0))[0]
+        a, b = max(cols[0] - 2, 0), min(cols[-1] + 3, nx)
+        ia, ib = max(rows[0] - 2, 0), min(rows[-1] + 3, ny)
+        x0, x1 = int(a * s), int(min((b - 2) * s, w))
+        y0, y1 = int(ia * s), int(min((ib - 2) * s, h))
+        self._warp = _Warp(np.ascontiguousarray(c[ia:ib, a:b]), (x0, x1, y0, y1))
+
+    # --- fixed-point maps ----------------------------------------------------------------------
+    def _strips(self, warp: _Warp):
+        """Row ranges [r0, r1) of the crop, each with the coarse rows j0..j1 of ``warp.sub``
+        whose bilinear upsampling gives those rows exactly (cell boundaries of the
+        padded upsampling ``cv2.resize(sub)``, whose row R lies between coarse rows
+        floor((R + 0.5) / s - 0.5) and the next)."""
+        s = self.step
+        x0, x1, y0, y1 = warp.crop
+        hc = y1 - y0
+        m = max(1, int(self.strip_cells))
+        # padded row R = s + crop row; the cell between coarse rows j and j + 1 starts at R = j s + s // 2
+        bounds = [0] + [j * s + s // 2 - s for j in range(1 + m, warp.sub.shape[0], m)
+                        if 0 < j * s + s // 2 - s < hc] + [hc]
+        for r0, r1 in zip(bounds[:-1], bounds[1:]):
+            R0, R1 = s + r0, s + r1
+            j0 = max((2 * R0 + 1 - s) // (2 * s), 0)
+            j1 = min((2 * R1 - 1 - s) // (2 * s) + 1, warp.sub.shape[0] - 1)
+            yield r0, r1, j0, j1
+
+    def _map_buffers(self, warp: _Warp):
+        x0, x1, y0, y1 = warp.crop
+        shape = (y1 - y0, x1 - x0)
+        if self._map1 is None or self._map1.shape[:2] != shape:
+            self._map1 = np.empty(shape + (2,), np.int16)
+            self._map2 = np.empty(shape, np.uint16)
+        return self._map1, self._map2
+
+    def _make_maps(self, warp: _Warp, content=None, dst=None) -> None:
+        """The fixed-point maps of ``warp`` into the kept buffers; with ``content``, each
+        strip is also resampled into ``dst`` (the crop of the projector image) at once.
+        The strips are shared out over :attr:`threads` threads (the caller and helpers;
+        OpenCV releases the GIL), each with its own scratch buffer."""
+        m1, m2 = self._map_buffers(warp)
+        x0, x1, y0, y1 = warp.crop
+        t_up = t_remap = 0.0
+        if x1 <= x0 or y1 <= y0:
+            pass
+        elif self._aligned:
+            strips = list(self._strips(warp))
+            n = max(1, min(self._n_threads(), len(strips)))
+            jobs = [_strip_pool(n).submit(self._run_strips, warp, strips[k::n], k, m1, m2, content, dst)
+                    for k in range(1, n)]
+            t_up, t_remap = self._run_strips(warp, strips[0::n], 0, m1, m2, content, dst)
+            for j in jobs:
+                j.result()
         else:
-            self._crop = (0, w, 0, h)
-            self._crop_map = cv2.remap(c, self._up_x, self._up_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        self.map1, self.map2 = cv2.convertMaps(self._crop_map, None, cv2.CV_16SC2)
-        self.timings["upsample_ms"] = 1000.0 * (time.perf_counter() - t0)
+            pc = time.perf_counter
+            t0 = pc()
+            full = cv2.remap(warp.sub, self._up_x, self._up_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            cv2.convertMaps(full, None, cv2.CV_16SC2, dstmap1=m1, dstmap2=m2)
+            t1 = pc()
+            if content is not None:
+                cv2.remap(content, m1, m2, cv2.INTER_LINEAR, dst=dst, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            t_up, t_remap = t1 - t0, pc() - t1
+        self._maps_of = warp
+        # the calling thread's share (the helpers work at the same time)
+        self.timings["upsample_ms"] = 1000.0 * t_up
+        if content is not None:
+            self.timings["remap_ms"] = 1000.0 * t_remap
+
+    def _n_threads(self) -> int:
+        n = self.threads if self.threads is not None else min(2, cv2.getNumThreads())
+        return max(1, int(n))
+
+    def _run_strips(self, warp: _Warp, strips, slot: int, m1, m2, content, dst) -> tuple[float, float]:
+        pc = time.perf_counter
+        s = self.step
+        x0, x1 = warp.crop[:2]
+        wc = x1 - x0
+        width = warp.sub.shape[1] * s
+        rows = (max(1, int(self.strip_cells)) + 2) * s
+        buf = self._strip_bufs.get(slot)
+        if buf is None or buf.shape[0] < rows or buf.shape[1] != width:
+            buf = self._strip_bufs[slot] = np.empty((rows, width, 2), np.float32)
+        t_up = t_remap = 0.0
+        for r0, r1, j0, j1 in strips:
+            t0 = pc()
+            n = (j1 - j0 + 1) * s
+            up = buf[:n]
+            cv2.resize(warp.sub[j0:j1 + 1], (width, n), dst=up, interpolation=cv2.INTER_LINEAR)
+            a = s + r0 - j0 * s
+            cv2.convertMaps(up[a:a + r1 - r0, s:s + wc], None, cv2.CV_16SC2, dstmap1=m1[r0:r1], dstmap2=m2[r0:r1])
+            t1 = pc()
+            if content is not None:
+                cv2.remap(content, m1[r0:r1], m2[r0:r1], cv2.INTER_LINEAR, dst=dst[r0:r1],
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            t_up += t1 - t0
+            t_remap += pc() - t1
+        return t_up, t_remap
+
+    @property
+    def map1(self):
+        """Fixed-point maps (``cv2.convertMaps`` ``CV_16SC2``: integer part, then the
+        interpolation table index) of the crop; None before the first update."""
+        return self._maps()[0]
+
+    @property
+    def map2(self):
+        return self._maps()[1]
+
+    def _maps(self):
+        warp = self._warp
+        if warp is None:
+            return None, None
+        if self._maps_of is not warp:
+            self._make_maps(warp)
+        return self._map1, self._map2
 
     def apply(self, content: np.ndarray, dst: np.ndarray | None = None) -> np.ndarray:
         """The projector image: ``content`` (the grid's size) resampled through the map;
         black outside the part of the projector image that can show content."""
-        if self.map1 is None:
+        warp = self._warp
+        if warp is None:
             raise RuntimeError("no warp yet: call update() with a surface first")
         gw, gh = self.grid.size_px
         if content.shape[:2] != (gh, gw):
@@ -177,26 +327,41 @@ class _MapBase:
         shape = (h, w) + content.shape[2:]
         if dst is None or dst.shape != shape or dst.dtype != content.dtype:
             dst = np.zeros(shape, content.dtype)
-        x0, x1, y0, y1 = self._crop
+        x0, x1, y0, y1 = warp.crop
         dst[:y0] = 0
         dst[y1:] = 0
         dst[y0:y1, :x0] = 0
         dst[y0:y1, x1:] = 0
         if x1 > x0 and y1 > y0:
-            cv2.remap(content, self.map1, self.map2, cv2.INTER_LINEAR, dst=dst[y0:y1, x0:x1],
-                      borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            if self._maps_of is not warp:
+                self._make_maps(warp, content, dst[y0:y1, x0:x1])
+            else:
+                t0 = time.perf_counter()
+                cv2.remap(content, self._map1, self._map2, cv2.INTER_LINEAR, dst=dst[y0:y1, x0:x1],
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+                self.timings["upsample_ms"] = 0.0
+                self.timings["remap_ms"] = 1000.0 * (time.perf_counter() - t0)
         return dst
 
     def full_map(self) -> np.ndarray:
-        """(H, W, 2) float32 content pixel coordinates of every projector pixel."""
-        if self._full_cache is None:
+        """(H, W, 2) float32 content pixel coordinates of every projector pixel (the last
+        update's; made on demand: one ``cv2.resize`` of the padded coarse crop)."""
+        warp = self._warp
+        if self._full_cache is None or self._full_cache[0] is not warp:
             w, h = self.proj_size
             full = np.full((h, w, 2), OUTSIDE, np.float32)
-            x0, x1, y0, y1 = self._crop
+            x0, x1, y0, y1 = warp.crop if warp is not None else (0, 0, 0, 0)
             if x1 > x0 and y1 > y0:
-                full[y0:y1, x0:x1] = self._crop_map
-            self._full_cache = full
-        return self._full_cache
+                if self._aligned:
+                    s = self.step
+                    sub = warp.sub
+                    up = cv2.resize(sub, (sub.shape[1] * s, sub.shape[0] * s), interpolation=cv2.INTER_LINEAR)
+                    full[y0:y1, x0:x1] = up[s:s + (y1 - y0), s:s + (x1 - x0)]
+                else:
+                    full[:] = cv2.remap(warp.sub, self._up_x, self._up_y, cv2.INTER_LINEAR,
+                                        borderMode=cv2.BORDER_REPLICATE)
+            self._full_cache = (warp, full)
+        return self._full_cache[1]
 
 
 class GeometricWarper(_MapBase):
@@ -266,8 +431,8 @@ class GeometricWarper(_MapBase):
         self.coarse_plane = Pp.reshape(len(self.vs), len(self.us), 3)
         xy = self.view.to_plane(Pp)
         px = self.grid.plane_to_px(xy)
-        self.timings["intersect_ms"] = 1000.0 * (time.perf_counter() - t0)
         self._finish(px)
+        self.timings["intersect_ms"] = 1000.0 * (time.perf_counter() - t0)
 
 
 class PaperWarper(_MapBase):
@@ -349,6 +514,7 @@ class PaperWarper(_MapBase):
         ok = D > 0
         if ok.sum() < 3:
             self._finish(np.full((self._query.shape[0], 2), np.nan))
+            self.timings["intersect_ms"] = 1000.0 * (time.perf_counter() - t0)
             return
         self.d_min, self.d_max = float(D[ok].min()), float(D[ok].max())
         D2 = self.d_max - (D[ok] - self.d_min)                      # eq. 2
@@ -358,8 +524,8 @@ class PaperWarper(_MapBase):
         pts = np.stack([u[good], v[good]], axis=1)
         interp = LinearNDInterpolator(pts, self._content_px[ok][good], fill_value=np.nan)
         px = interp(self._query)
-        self.timings["intersect_ms"] = 1000.0 * (time.perf_counter() - t0)
         self._finish(px)
+        self.timings["intersect_ms"] = 1000.0 * (time.perf_counter() - t0)
 
 
 def make_warper(cal, area, grid: ContentGrid, method: str = "geometric", view=None, step: int = 8):
