@@ -4,9 +4,9 @@ For an 848x480 depth frame and a 1920x1080 projector frame (the virtual rig at f
 resolution, ``wavy``, the area found by the area step with the rig's exact
 calibration), the median per-frame time of refine + warp map + remap, and in the
 same loop the median time of one ``cv2.remap`` of the same frame with precomputed
-fixed-point maps (the floor every pre-warp pays). The depth frame is cropped (a copy,
-timed as part of refine) to the part the projector's rays can cross between 250 mm
-and 2 m (``--full-depth`` refines all of it). Resident memory is read at the
+fixed-point maps (the floor every pre-warp pays). The depth frame is cropped (timed
+as part of refine) to the part the projector's rays can cross between 250 mm and 2 m,
+its corners on the refiner's 4 x 4 block grid (``--full-depth`` refines all of it). Resident memory is read at the
 start (after warm-up) and at the end of the run. Depth frames cycle through a bank
 of noisy frames rendered once.
 
@@ -61,7 +61,7 @@ def run_bench(frames: int = 10000, surface: str = "wavy", method: str = "geometr
                          Symbol("stop", (0.7 * W, 0.5 * H), 0.3 * H, 0, (0, 0, 255))])
     content = np.ascontiguousarray(scene.render(grid))
     warper = make_warper(cal, area, grid, method=method, step=pick_step(cal.projector.size, 24))
-    x0, y0, x1, y1 = warper.depth_roi() if crop_depth else (0, 0, *cal.depth.size)
+    x0, y0, x1, y1 = warper.depth_roi(align=refiner.params["decimate"]) if crop_depth else (0, 0, *cal.depth.size)
     depth_bank = [np.ascontiguousarray((rig.render_depth().astype(np.float32) * np.float32(cal.depth_unit_mm)))
                   for _ in range(bank)]
     out = None
@@ -69,7 +69,7 @@ def run_bench(frames: int = 10000, surface: str = "wavy", method: str = "geometr
     refiner.reset()
     # warm-up (allocations, caches)
     def crop(d):
-        return np.ascontiguousarray(d[y0:y1, x0:x1]) if crop_depth else d
+        return d[y0:y1, x0:x1] if crop_depth else d      # a view: the refiner's first pass copies it
 
     for i in range(10):
         warper.update(refiner.refine(crop(depth_bank[i % bank])), offset=(x0, y0))

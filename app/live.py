@@ -78,7 +78,8 @@ class LivePipeline:
                                   step=step or pick_step(cal.projector.size, 24))
         # refine only the part of the depth frame the projector's rays can cross
         w, h = cal.depth.size
-        self.depth_roi = self.warper.depth_roi() if crop_depth else (0, 0, w, h)
+        align = int(getattr(refiner, "params", {}).get("decimate", 1))     # on the refiner's block grid
+        self.depth_roi = self.warper.depth_roi(align=align) if crop_depth else (0, 0, w, h)
         self.on_disconnect = on_disconnect
         self.freeze_surface = bool(freeze_surface)
         self._content = content
@@ -180,7 +181,7 @@ class LivePipeline:
             x0, y0, x1, y1 = self.depth_roi
             depth = frames.depth_mm
             if (x0, y0, x1, y1) != (0, 0, depth.shape[1], depth.shape[0]):
-                depth = np.ascontiguousarray(depth[y0:y1, x0:x1])
+                depth = depth[y0:y1, x0:x1]          # a view: the refiner's first pass copies it
             self.surface_mm = self.refiner.refine(depth)
             t["refine_ms"] = 1000.0 * (time.perf_counter() - t0)
             self.warper.update(self.surface_mm, offset=(x0, y0))

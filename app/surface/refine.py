@@ -247,7 +247,10 @@ def _decimate(img: np.ndarray, f: int, pad: str = "constant") -> np.ndarray:
     h, w = img.shape[:2]
     H, W = -(-h // f) * f, -(-w // f) * f
     if (H, W) != (h, w):
-        img = np.pad(img, ((0, H - h), (0, W - w)) + ((0, 0),) * (img.ndim - 2), mode=pad)
+        if pad not in ("constant", "edge"):
+            raise ValueError(f"pad must be 'constant' or 'edge', got {pad!r}")
+        img = cv2.copyMakeBorder(img, 0, H - h, 0, W - w,
+                                 cv2.BORDER_CONSTANT if pad == "constant" else cv2.BORDER_REPLICATE, value=0)
     return cv2.resize(img, (W // f, H // f), interpolation=cv2.INTER_AREA)
 
 

@@ -47,15 +47,19 @@ class DepthMapSurface:
         self.depth = d
         self.K = np.asarray(K, np.float64)
         self.dist = None if dist is None or not np.any(np.asarray(dist) != 0) else np.asarray(dist, np.float64)
-        valid = (d > 0).astype(np.float32)
-        self.valid = valid
-        self.has_holes = bool((valid < 1).any())
-        if valid.any():
-            vals = d[d > 0]
-            self.z_min = float(vals.min())
-            self.z_max = float(vals.max())
-        else:
-            self.z_min = self.z_max = float("nan")
+        lo, hi = cv2.minMaxLoc(d)[:2] if d.size else (0.0, 0.0)
+        # a refined surface has no holes (no mask needed); minMaxLoc skips NaN, so look for it
+        self.has_holes = not lo > 0 or bool(np.isnan(d).any())
+        self.valid = None
+        if self.has_holes:
+            ok = d > 0                                  # (NaN is not > 0: invalid, like 0)
+            self.valid = ok.astype(np.float32)
+            if ok.any():
+                lo, hi = cv2.minMaxLoc(d, ok.astype(np.uint8))[:2]
+            else:
+                lo = hi = float("nan")
+        self.z_min = float(lo)
+        self.z_max = float(hi)
 
     def _pixels(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         z = P[..., 2]
@@ -76,21 +80,27 @@ class DepthMapSurface:
         shape = np.shape(u)
         n = int(np.size(u))
         h, w = self.depth.shape
-        cols = 4096 if n > 4096 else max(n, 1)
-        rows = -(-n // cols)
-        uu = np.full(rows * cols, -10.0, np.float32)
-        vv = np.full(rows * cols, -10.0, np.float32)
-        uu[:n] = np.ravel(u)
-        vv[:n] = np.ravel(v)
+        if 0 < n and (len(shape) == 2 and shape[0] < 32767 and shape[1] < 32767 or len(shape) == 1 and n < 32767):
+            # already a map cv2.remap takes as it is (rays x march samples, or one row)
+            uu = np.ascontiguousarray(u, dtype=np.float32).reshape(-1, shape[-1])
+            vv = np.ascontiguousarray(v, dtype=np.float32).reshape(-1, shape[-1])
+        else:
+            cols = 4096 if n > 4096 else max(n, 1)
+            rows = -(-n // cols)
+            uu = np.full(rows * cols, -10.0, np.float32)
+            vv = np.full(rows * cols, -10.0, np.float32)
+            uu[:n] = np.ravel(u)
+            vv[:n] = np.ravel(v)
+            uu, vv = uu.reshape(rows, cols), vv.reshape(rows, cols)
         with np.errstate(invalid="ignore"):
             inside = (uu >= 0) & (uu <= w - 1) & (vv >= 0) & (vv <= h - 1)
-        uu, vv = uu.reshape(rows, cols), vv.reshape(rows, cols)
-        z = cv2.remap(self.depth, uu, vv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(-1)
+        z = cv2.remap(self.depth, uu, vv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         if self.has_holes:
-            ok = cv2.remap(self.valid, uu, vv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(-1)
+            ok = cv2.remap(self.valid, uu, vv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
             inside &= ok > 0.9999
-        z = np.where(inside, z, np.nan)[:n]
-        return z.reshape(shape)
+        if not inside.all():
+            z[~inside] = np.nan
+        return z.reshape(-1)[:n].reshape(shape)
 
     def sample(self, P: np.ndarray) -> np.ndarray:
         """Surface Z under points ``P`` (..., 3) (depth frame): NaN where not valid."""
@@ -147,15 +157,18 @@ def intersect_rays(surface: DepthMapSurface, o: np.ndarray, d: np.ndarray, n_mar
     ws = np.linspace(1.0 / z_lo, 1.0 / z_hi, n_march)
     Zs = (1.0 / ws).astype(np.float32)
     if surface.dist is None:
-        w32 = ws.astype(np.float32)[None, :]
-        f = surface.sample_px(Au[:, None] * w32 + Bu[:, None], Av[:, None] * w32 + Bv[:, None]) - Zs[None, :]
+        # all samples' depth pixels in one product: [Au Bu; Av Bv] (2n x 2) @ [w; 1] (2 x m)
+        W = np.stack([ws.astype(np.float32), np.ones(n_march, np.float32)])
+        UV = np.concatenate([np.stack([Au, Bu], axis=1), np.stack([Av, Bv], axis=1)]) @ W
+        f = surface.sample_px(UV[:n], UV[n:]) - Zs[None, :]
     else:
         f = surf_z(np.arange(n), np.broadcast_to(Zs, (n, n_march))) - Zs[None, :]
-    front = f > 0
     behind = f <= 0
+    # in front: f > 0; where no sample is NaN (off the view or on a hole), that is ~behind
+    front = ~behind if not np.isnan(f).any() else f > 0
     cross = behind[:, 1:] & front[:, :-1]
-    has = cross.any(axis=1) & fwd
     k = np.argmax(cross, axis=1)
+    has = cross[np.arange(n), k] & fwd                   # the first crossing, if any
     idx = np.nonzero(has)[0]
     if idx.size == 0:
         return out

@@ -385,13 +385,15 @@ class GeometricWarper(_MapBase):
         self.ray_o = self.T_depth_proj[:3, 3].copy()
         self.ray_d = d_proj @ self.T_depth_proj[:3, :3].T
 
-    def depth_roi(self, z_near_mm: float = 250.0, z_far_mm: float = 2000.0, margin_px: int = 16
+    def depth_roi(self, z_near_mm: float = 250.0, z_far_mm: float = 2000.0, margin_px: int = 16, align: int = 1
                   ) -> tuple[int, int, int, int]:
         """The part of the depth image that any projector ray can cross between
         ``z_near_mm`` and ``z_far_mm`` (depth-frame Z), as ``(x0, y0, x1, y1)``
         (exclusive ends): refining only this crop gives the same warp for every
         surface in that range (the paper, too, works on "the depth array of this
-        specific area")."""
+        specific area"). ``align``: the corners are moved outwards to multiples of it
+        (within the image), e.g. the refiner's decimation, so the crop's blocks are
+        the whole frame's and need no padding."""
         w, h = self.cal.depth.size
         if self.cal.depth.dist is not None and np.any(self.cal.depth.dist != 0):
             return 0, 0, w, h
@@ -413,6 +415,9 @@ class GeometricWarper(_MapBase):
         y1 = int(np.clip(np.ceil(v.max()) + margin_px + 1, 0, h))
         if x1 - x0 < 2 or y1 - y0 < 2:
             return 0, 0, w, h
+        a = max(1, int(align))
+        x0, y0 = x0 // a * a, y0 // a * a
+        x1, y1 = min(-(-x1 // a) * a, w), min(-(-y1 // a) * a, h)
         return x0, y0, x1, y1
 
     def update(self, surface_mm: np.ndarray, offset: tuple[int, int] = (0, 0)) -> None:

@@ -209,3 +209,21 @@ def test_bench_refine_command(tmp_path, capsys):
     assert set(r) >= {"paper", "default", "default_full", "default_no_edges", "input"}
     assert r["default"]["last"]["rmse_valid_mm"] < r["input"]["rmse_valid_mm"]
     assert json.dumps(res)
+
+
+def test_decimate_pads_like_numpy():
+    from app.surface.refine import _decimate
+
+    rng = np.random.default_rng(5)
+    for shape, dt in [((297, 615), np.float32), ((297, 615), np.uint8), ((7, 9), np.float32),
+                      ((295, 613, 2), np.float32), ((296, 616), np.float32)]:
+        a = (rng.random(shape) * 200).astype(dt)
+        H, W = -(-shape[0] // 4) * 4, -(-shape[1] // 4) * 4
+        for pad in ("constant", "edge"):
+            ref = np.pad(a, ((0, H - shape[0]), (0, W - shape[1])) + ((0, 0),) * (a.ndim - 2), mode=pad)
+            exp = ref.reshape(H // 4, 4, W // 4, 4, *a.shape[2:]).astype(np.float64).mean(axis=(1, 3))
+            got = _decimate(a, 4, pad=pad)
+            assert got.shape == exp.shape
+            assert np.abs(got - exp).max() <= (0.5 if dt == np.uint8 else 1e-3)
+    with pytest.raises(ValueError, match="pad"):
+        _decimate(np.zeros((5, 5), np.float32), 4, pad="reflect")
