@@ -53,7 +53,7 @@ def _settle(controller) -> int:
     return int(dev.rig.config.projector_latency_frames) if dev is not None and dev.rig is not None else 3
 
 
-def adopt_new_toplevels(owner: QWidget, before: set[int]) -> None:
+def adopt_new_toplevels(owner: QWidget, before: dict[int, QWidget]) -> None:
     """pyqtgraph's context menus are parentless top-level widgets held by its Python
     objects: parent the ones made since ``before`` to ``owner`` so they go with it."""
     from PySide6.QtWidgets import QApplication
@@ -63,10 +63,13 @@ def adopt_new_toplevels(owner: QWidget, before: set[int]) -> None:
             w.setParent(owner, w.windowFlags())
 
 
-def toplevel_ids() -> set[int]:
+def toplevel_ids() -> dict[int, QWidget]:
+    """The top-level widgets now, by ``id`` of their Python wrappers, holding the wrappers:
+    a wrapper made only for the listing would otherwise be freed and its ``id`` reused by
+    a new widget's wrapper, which would then pass for an old one (and not be adopted)."""
     from PySide6.QtWidgets import QApplication
 
-    return {id(w) for w in QApplication.topLevelWidgets()}
+    return {id(w): w for w in QApplication.topLevelWidgets()}
 
 
 def capture_view_job(source, out, spec: BoardSpec, name: str, settle: int):
@@ -450,6 +453,7 @@ class CameraCalibrationPage(_StepPage):
                           "capture 10-20 views, then Calibrate.")
         self._enable()
         adopt_new_toplevels(self, self._toplevels_before)
+        self._toplevels_before = None  # the wrappers it held can go
 
     # --- model -----------------------------------------------------------------------------
     def _model_changed(self, ev: Event) -> None:
@@ -707,6 +711,7 @@ class ProjectorCalibrationPage(_StepPage):
                           "in different directions.")
         self._enable()
         adopt_new_toplevels(self, self._toplevels_before)
+        self._toplevels_before = None  # the wrappers it held can go
 
     def _model_changed(self, ev: Event) -> None:
         if ev.field == "steps":
@@ -894,6 +899,7 @@ class ProjectionAreaPage(_StepPage):
                           "plane and picks the largest correction rectangle.")
         self._enable()
         adopt_new_toplevels(self, self._toplevels_before)
+        self._toplevels_before = None  # the wrappers it held can go
 
     def _model_changed(self, ev: Event) -> None:
         if ev.field in ("steps", "calibration"):

@@ -49,7 +49,7 @@ class LivePreview(pg.GraphicsLayoutWidget):
     def __init__(self, parent=None) -> None:
         from PySide6.QtWidgets import QApplication
 
-        before = {id(w) for w in QApplication.topLevelWidgets()}
+        before = {id(w): w for w in QApplication.topLevelWidgets()}  # holding the wrappers: ids stay unique
         super().__init__(parent)
         self.setBackground("k")
         self.color_view = self.addViewBox(row=0, col=0, lockAspect=True, invertY=True, enableMouse=False)

@@ -326,9 +326,22 @@ class MainWindow(QMainWindow):
                 page.dispose()
             self.devices_page.stop()
             self.controller.shutdown()
+            close_graphics_views(self)
             self._unsubscribe()
             self.closing.emit()
         event.accept()
+
+
+def close_graphics_views(root: QWidget) -> None:
+    """pyqtgraph's own teardown for every graphics view under ``root`` (each scene is
+    cleared while its items are whole). Left to the window's deletion, the scenes are
+    cleared mid-destruction, which crashed now and then (a segfault in
+    ``~QGraphicsWidget`` while deleting a closed window)."""
+    import pyqtgraph as pg
+
+    for view in root.findChildren(pg.GraphicsView):
+        if not getattr(view, "closed", False):
+            view.close()
 
 
 def mark_steps_from_calibration(session: Session, cal, source: str) -> None:

@@ -39,7 +39,9 @@ def no_leaked_widgets():
     had_app = QApplication.instance() is not None
     if had_app:
         _flush()
-    before = {id(w) for w in QApplication.topLevelWidgets()} if had_app else set()
+    # hold the wrappers: a wrapper made only for this listing would be freed and its id
+    # taken by a new widget's, which would then pass for an old one
+    before = {id(w): w for w in QApplication.topLevelWidgets()} if had_app else {}
     yield
     if QApplication.instance() is None:
         return
