@@ -1,38 +1,91 @@
-"""Step 5, Live (first cut): runs :class:`app.live.LivePipeline` on the connected camera
-with the session's calibration (it must hold a projection area) and a metric grid,
-shows the pre-warped projector frame and the pipeline's fps, latency and stage
-times, and can blank the projector or freeze the surface.
+"""Step 5, Live: runs :class:`app.live.LivePipeline` on the connected camera with the
+session's calibration (it must hold a projection area), and shows three live views:
+the pre-warped projector frame, the refined depth (``pipeline.surface_mm``, a colour
+map over the fixed range :data:`DEPTH_RANGE_MM` with a colour bar) and the camera's
+colour frame (on the virtual rig the camera sees what the projector shows on the
+simulated surface), with the pipeline's fps, latency and stage times.
 
-The pipeline runs on its own threads. Its ``show`` lands in :class:`LiveOutput`,
-which hands the frame to the virtual rig's projector at once (thread-safe) and
-keeps it for the GUI thread, whose timer puts it on the projector window; no widget
-is touched from the pipeline's threads.
+Content (the picker): a metric grid (50 mm), symbols, an image file, or a grid of
+calibration dots. Every content change, the picker's or anyone else's (a robot API
+composed on top), goes through :meth:`LivePage.set_content`, which hands it to the
+pipeline. In symbols mode a click in the projector-frame view places the chosen
+symbol (kind, size, rotation, colour) at the clicked point; see
+:meth:`LivePage.plane_at_view_point` for how the click becomes plane millimetres.
 
-Not in this cut (the issue's second half): content picker, viewing model choice,
-Verify with the accuracy scatter, the live depth and camera views.
+Viewing model: orthographic (default) or perspective from an eye position in the
+plane frame (mm); a change reaches the running pipeline's warper at its next frame
+(:meth:`app.live.LivePipeline.set_view`). Verify measures the accuracy: on the
+virtual rig with its ground truth (:func:`app.evaluate.evaluate`), on real hardware,
+or on the rig when asked, with the camera (:func:`app.verify_camera.verify_with_camera`).
+
+Threads: the pipeline runs on its own threads. Its ``show`` lands in
+:class:`LiveOutput`, which hands the frame to the virtual rig's projector at once
+(thread-safe) and keeps it, with the warp map that made it, for the GUI thread,
+whose timer puts it on the projector window and updates the three image items (one
+per view, fixed levels, big frames shrunk into reused buffers first); no widget is
+touched from the pipeline's threads. The camera frame is the pipeline's own
+``last_frameset`` (no second reader on the camera).
 """
 
 from __future__ import annotations
 
+import functools
 import threading
 
+import cv2
 import numpy as np
 import pyqtgraph as pg
-from PySide6.QtCore import QTimer, Signal
-from PySide6.QtWidgets import (QCheckBox, QComboBox, QHBoxLayout, QLabel, QPushButton, QVBoxLayout, QWidget)
+from PySide6.QtCore import QPointF, QRectF, Qt, QTimer, Signal
+from PySide6.QtWidgets import (QCheckBox, QComboBox, QDoubleSpinBox, QFileDialog, QHBoxLayout, QLabel, QLineEdit,
+                               QPushButton, QVBoxLayout, QWidget)
 
+from app.content import SymbolScene
 from app.session import Event, Session, StepStatus
 from ui.controller import DeviceController, fit_1to1
+from ui.devices_page import DEPTH_RANGE_MM
+
+#: the content picker's choices (in the combo's order)
+CONTENT_CHOICES = {"grid": "metric grid (50 mm)", "symbols": "symbols", "image": "image file ...",
+                   "dots": "calibration grid (dots)"}
+#: symbol colours offered (BGR)
+COLOURS = {"white": (255, 255, 255), "red": (0, 0, 255), "green": (0, 255, 0), "blue": (255, 0, 0),
+           "yellow": (0, 255, 255), "cyan": (255, 255, 0)}
+#: largest widths the views are shown at (bigger frames are shrunk first: the GUI thread stays cheap)
+PROJECTOR_VIEW_MAX_W = 960
+CAMERA_VIEW_MAX_W = 640
+DEPTH_VIEW_MAX_W = 424
+DOTS_SPACING_MM = 50.0
+
+
+def dots_lattice(size_mm, spacing_mm: float = DOTS_SPACING_MM) -> np.ndarray:
+    """(N, 2) plane positions of a square lattice of dots, ``spacing_mm`` apart, centred
+    in the area (the "calibration grid" content)."""
+    W, H = size_mm
+    nx, ny = max(1, int(W // spacing_mm)), max(1, int(H // spacing_mm))
+    xs = (W - (nx - 1) * spacing_mm) / 2 + spacing_mm * np.arange(nx)
+    ys = (H - (ny - 1) * spacing_mm) / 2 + spacing_mm * np.arange(ny)
+    xx, yy = np.meshgrid(xs, ys)
+    return np.stack([xx.ravel(), yy.ravel()], axis=1)
+
+
+class DotsGrid(SymbolScene):
+    """The "calibration grid" content: dots on a lattice (a :class:`~app.content.SymbolScene`
+    the picker tells apart from the operator's symbols)."""
 
 
 class LiveOutput:
-    """The pipeline's :class:`~app.devices.base.ProjectorOutput` (called from its worker thread)."""
+    """The pipeline's :class:`~app.devices.base.ProjectorOutput` (called from its worker thread).
 
-    def __init__(self, size: tuple[int, int], sink=None) -> None:
+    ``tag`` (optional, called on the caller's thread with each frame) returns what
+    belongs with the frame (the warp map that made it); :meth:`take_tagged` gives both."""
+
+    def __init__(self, size: tuple[int, int], sink=None, tag=None) -> None:
         self.size = tuple(size)
         self.sink = sink
+        self.tag = tag
         self._lock = threading.Lock()
         self._latest: np.ndarray | None = None
+        self._latest_tag = None
         self._seq = 0
         self._taken = 0
 
@@ -43,23 +96,64 @@ class LiveOutput:
             raise ValueError(f"projector frame must be uint8 ({h}, {w}[, 3]), got {img.dtype} {img.shape}")
         if self.sink is not None:
             self.sink(img)
+        tag = self.tag() if self.tag is not None else None
         with self._lock:
             self._latest = img
+            self._latest_tag = tag
             self._seq += 1
 
-    def take(self) -> np.ndarray | None:
+    def take_tagged(self):
+        """(frame, tag) if a frame arrived since the last take, else (None, None)."""
         with self._lock:
             if self._seq == self._taken:
-                return None
+                return None, None
             self._taken = self._seq
-            return self._latest
+            return self._latest, self._latest_tag
+
+    def take(self) -> np.ndarray | None:
+        return self.take_tagged()[0]
+
+
+class _Shrinker:
+    """A frame shrunk to at most ``max_w`` wide (integer factor) into a reused buffer,
+    BGR turned RGB; small frames are only converted (the buffer is reused too)."""
+
+    def __init__(self, max_w: int, interpolation: int, rgb: bool) -> None:
+        self.max_w, self.interpolation, self.rgb = max_w, interpolation, rgb
+        self._small = None
+        self._out = None
+
+    def __call__(self, img: np.ndarray) -> np.ndarray:
+        h, w = img.shape[:2]
+        f = -(-w // self.max_w)
+        if f > 1:
+            shape = (h // f, w // f) + img.shape[2:]
+            if self._small is None or self._small.shape != shape or self._small.dtype != img.dtype:
+                self._small = np.empty(shape, img.dtype)
+            cv2.resize(img, (w // f, h // f), dst=self._small, interpolation=self.interpolation)
+            img = self._small
+        if not self.rgb or img.ndim != 3:
+            if f > 1:
+                return img
+            if self._out is None or self._out.shape != img.shape or self._out.dtype != img.dtype:
+                self._out = np.empty_like(img)
+            np.copyto(self._out, img)
+            return self._out
+        if self._out is None or self._out.shape != img.shape:
+            self._out = np.empty(img.shape, np.uint8)
+        cv2.cvtColor(img, cv2.COLOR_BGR2RGB, dst=self._out)
+        return self._out
 
 
 class LivePage(QWidget):
     status_message = Signal(str)
     verify_finished = Signal()
+    content_changed = Signal(object)
+    #: (x_mm, y_mm) of a symbol placed by a click
+    symbol_placed = Signal(float, float)
 
     def __init__(self, session: Session, controller: DeviceController, parent=None) -> None:
+        from app.content import GridContent, symbol_names
         from ui.calibration_pages import adopt_new_toplevels, toplevel_ids
 
         before = toplevel_ids()
@@ -68,9 +162,12 @@ class LivePage(QWidget):
         self.controller = controller
         self.pipeline = None
         self.output: LiveOutput | None = None
+        self.content = GridContent(spacing_mm=50.0)
+        self.symbols: list = []
         self.head = QLabel("<h2>Live</h2>")
         self.note = QLabel()
         self.note.setWordWrap(True)
+        # --- run ---
         self.start_button = QPushButton("Start live projection")
         self.stop_button = QPushButton("Stop")
         self.blank_button = QPushButton("Blank projector")
@@ -78,57 +175,163 @@ class LivePage(QWidget):
         self.method = QComboBox()
         self.method.addItems(["geometric", "paper"])
         self.verify_button = QPushButton("Verify")
-        self.verify_button.setToolTip("accuracy: project dots, find where they land (virtual rig: its ground truth), "
-                                      "RMSE / mean / max in mm")
+        self.verify_button.setToolTip("accuracy: project dots, find where they land (virtual rig: its ground truth; "
+                                      "real hardware: the colour camera), RMSE / mean / max in mm")
+        self.verify_camera = QCheckBox("with the camera")
+        self.verify_camera.setToolTip("on the virtual rig: measure with its camera, as on real hardware "
+                                      "(real hardware always does)")
+        # --- content ---
+        self.content_combo = QComboBox()
+        for key, label in CONTENT_CHOICES.items():
+            self.content_combo.addItem(label, key)
+        self.symbol_kind = QComboBox()
+        self.symbol_kind.addItems(symbol_names())
+        self.symbol_size = QDoubleSpinBox()
+        self.symbol_size.setRange(2.0, 2000.0)
+        self.symbol_size.setValue(50.0)
+        self.symbol_size.setSuffix(" mm")
+        self.symbol_rotation = QDoubleSpinBox()
+        self.symbol_rotation.setRange(-360.0, 360.0)
+        self.symbol_rotation.setSuffix(" deg")
+        self.symbol_colour = QComboBox()
+        for name, bgr in COLOURS.items():
+            self.symbol_colour.addItem(name, bgr)
+        self.symbol_text = QLineEdit("A")
+        self.symbol_text.setPlaceholderText("text")
+        self.symbol_text.setMaximumWidth(90)
+        self.clear_button = QPushButton("Clear symbols")
+        # --- viewing model ---
+        self.view_combo = QComboBox()
+        self.view_combo.addItem("orthographic", "orthographic")
+        self.view_combo.addItem("perspective (eye)", "perspective")
+        self.eye = []
+        for name, value in (("x", 200.0), ("y", 125.0), ("z", 1000.0)):
+            sb = QDoubleSpinBox()
+            sb.setRange(1.0 if name == "z" else -10000.0, 10000.0)
+            sb.setDecimals(0)
+            sb.setValue(value)
+            sb.setPrefix(f"{name} ")
+            sb.setSuffix(" mm")
+            sb.setKeyboardTracking(False)
+            self.eye.append(sb)
+        # --- figures ---
         self.verify_label = QLabel()
         self.verify_label.setWordWrap(True)
         self.verify_plot = pg.GraphicsLayoutWidget()
         self.verify_plot.setBackground("k")
         self.verify_item = self.verify_plot.addPlot(title="Verify, plane frame (mm): o target, x landed")
         self.verify_item.setAspectLocked(True)
-        self.verify_plot.setFixedWidth(380)
+        self.verify_plot.setFixedWidth(300)
         self.verify_result = None
         self._verify_worker = None
+        self._verify_resume_live = False
+        self._verify_route = ""
         self.stats = QLabel("not running")
         self.stats.setWordWrap(True)
+        # --- views: projector frame (click to place), camera and depth ---
         self.view = pg.GraphicsLayoutWidget()
         self.view.setBackground("k")
         self.vb = self.view.addViewBox(lockAspect=True, invertY=True, enableMouse=False, enableMenu=False)
         self.frame_item = pg.ImageItem()
         self.vb.addItem(self.frame_item)
-        row = QHBoxLayout()
+        self.views = pg.GraphicsLayoutWidget()
+        self.views.setBackground("k")
+        self.camera_vb = self.views.addViewBox(row=0, col=0, lockAspect=True, invertY=True, enableMouse=False,
+                                               enableMenu=False)
+        self.camera_item = pg.ImageItem()
+        self.camera_vb.addItem(self.camera_item)
+        self.depth_vb = self.views.addViewBox(row=1, col=0, lockAspect=True, invertY=True, enableMouse=False,
+                                              enableMenu=False)
+        self.depth_item = pg.ImageItem()
+        self.depth_vb.addItem(self.depth_item)
+        self.depth_bar = pg.ColorBarItem(values=DEPTH_RANGE_MM, colorMap=pg.colormap.get("turbo"),
+                                         interactive=False, label="refined depth (mm)")
+        self.depth_bar.setImageItem(self.depth_item, insert_in=None)
+        self.views.addItem(self.depth_bar, row=1, col=1)
+        self._shrink_frame = _Shrinker(PROJECTOR_VIEW_MAX_W, cv2.INTER_AREA, rgb=True)
+        self._shrink_camera = _Shrinker(CAMERA_VIEW_MAX_W, cv2.INTER_AREA, rgb=True)
+        self._shrink_depth = _Shrinker(DEPTH_VIEW_MAX_W, cv2.INTER_NEAREST, rgb=False)
+        self._frame_size = None
+        self._camera_size = None
+        self._depth_size = None
+        self._shown_fs = None
+        self._shown_surface = None
+        self._click_map = None        # (coarse, us, vs, grid) of the frame on view
+        self.frames_shown = 0
+
+        run = QHBoxLayout()
         for w in (self.start_button, self.stop_button, self.blank_button, QLabel("Method"), self.method, self.freeze,
-                  self.verify_button):
-            row.addWidget(w)
-        row.addStretch(1)
+                  self.verify_button, self.verify_camera):
+            run.addWidget(w)
+        run.addStretch(1)
+        content = QHBoxLayout()
+        for w in (QLabel("Content"), self.content_combo, QLabel("symbol"), self.symbol_kind, self.symbol_size,
+                  self.symbol_rotation, self.symbol_colour, self.symbol_text, self.clear_button):
+            content.addWidget(w)
+        content.addStretch(1)
+        viewing = QHBoxLayout()
+        viewing.addWidget(QLabel("Viewing model"))
+        viewing.addWidget(self.view_combo)
+        for sb in self.eye:
+            viewing.addWidget(sb)
+        viewing.addStretch(1)
         v = QVBoxLayout(self)
         v.addWidget(self.head)
         v.addWidget(self.note)
-        v.addLayout(row)
-        v.addWidget(QLabel("Pre-warped projector frame:"))
+        v.addLayout(run)
+        v.addLayout(content)
+        v.addLayout(viewing)
+        v.addWidget(QLabel("Pre-warped projector frame (symbols mode: click to place) | camera | refined depth:"))
         views = QHBoxLayout()
-        views.addWidget(self.view, 1)
+        views.addWidget(self.view, 3)
+        views.addWidget(self.views, 2)
         views.addWidget(self.verify_plot)
         v.addLayout(views, 1)
         v.addWidget(self.stats)
         v.addWidget(self.verify_label)
+
         self.start_button.clicked.connect(self.start)
         self.stop_button.clicked.connect(self.stop)
         self.blank_button.clicked.connect(self.blank)
         self.freeze.toggled.connect(self._freeze)
-        self.verify_button.clicked.connect(self.verify)
+        self.method.currentTextChanged.connect(lambda _: self._update())
+        self.verify_button.clicked.connect(lambda: self.verify())  # not verify(checked)
+        self.content_combo.activated.connect(self._content_chosen)
+        self.clear_button.clicked.connect(self.clear_symbols)
+        self.view_combo.currentIndexChanged.connect(lambda _: self._view_changed())
+        for sb in self.eye:
+            sb.valueChanged.connect(lambda _: self._view_changed())
+        self.view.scene().sigMouseClicked.connect(self._clicked)
         self.timer = QTimer(self)
         self.timer.setInterval(15)
         self.timer.timeout.connect(self._pull)
         self._unsubscribe = session.subscribe(self._model_changed)
-        self.frames_shown = 0
+        self._content_mode = "grid"
         self._update()
         # after the plots joined the layout: Qt deletes children in order, the menus last
         adopt_new_toplevels(self, before)
 
     def _model_changed(self, ev: Event) -> None:
+        if ev.field == "calibration":
+            self._centre_eye()
         if ev.field in ("calibration", "steps"):
             self._update()
+
+    def _area_size(self):
+        cal = self.session.calibration
+        if cal is None or cal.projection_area is None:
+            return None
+        return tuple(float(x) for x in cal.projection_area["size_mm"])
+
+    def _centre_eye(self) -> None:
+        """The eye's default: above the middle of the correction area, 1 m out."""
+        size = self._area_size()
+        if size is None:
+            return
+        for sb, value in zip(self.eye, (size[0] / 2, size[1] / 2, 1000.0)):
+            sb.blockSignals(True)
+            sb.setValue(value)
+            sb.blockSignals(False)
 
     def why_not(self) -> str:
         """Why live cannot start now ("" when it can)."""
@@ -146,17 +349,36 @@ class LivePage(QWidget):
     def _update(self) -> None:
         why = self.why_not()
         running = self.pipeline is not None
-        self.start_button.setEnabled(not why and not running)
-        self.verify_button.setEnabled(not why and self._verify_worker is None)
+        busy = self._verify_worker is not None
+        self.start_button.setEnabled(not why and not running and not busy)
+        self.verify_button.setEnabled(not why and not busy)
         self.stop_button.setEnabled(running)
-        self.note.setText(why or ("running" if running else "ready: a 50 mm grid over the correction area"))
+        symbols = self._content_mode == "symbols"
+        for w in (self.symbol_kind, self.symbol_size, self.symbol_rotation, self.symbol_colour, self.symbol_text,
+                  self.clear_button):
+            w.setEnabled(symbols)
+        paper = self.method.currentText() == "paper"
+        self.view_combo.setEnabled(not paper)
+        if paper and self.view_combo.currentIndex() != 0:
+            self.view_combo.setCurrentIndex(0)
+        for sb in self.eye:
+            sb.setEnabled(not paper and self.view_combo.currentData() == "perspective")
+        dev = self.controller.device
+        self.verify_camera.setVisible(dev is not None and dev.rig is not None)
+        if running:
+            self.note.setText("running")
+        else:
+            self.note.setText(why or f"ready: {CONTENT_CHOICES[self._content_mode]} over the correction area")
 
+    # --- running ------------------------------------------------------------------------------
     def start(self) -> bool:
         why = self.why_not()
         if why:
             self.note.setText(why)
             return False
-        from app.content import GridContent
+        if self._verify_worker is not None:
+            self.note.setText("wait for Verify to finish")
+            return False
         from app.live import LivePipeline
 
         tee = self.controller.output
@@ -164,12 +386,16 @@ class LivePage(QWidget):
         self.controller.pause_preview()  # the pipeline reads the camera now
         try:
             self.pipeline = LivePipeline(self.controller.device.source, self.output, self.session.calibration,
-                                         GridContent(spacing_mm=50.0), method=self.method.currentText(),
+                                         self.content, method=self.method.currentText(), view=self.view_model(),
                                          freeze_surface=self.freeze.isChecked())
         except (ValueError, RuntimeError) as exc:
             self.controller.resume_preview()
             self.note.setText(f"cannot start live: {exc}")
             return False
+        warper, grid = self.pipeline.warper, self.pipeline.grid
+        # the map that made each frame travels with it (read on the worker thread, right after the remap)
+        self.output.tag = lambda: (warper.coarse, warper.us, warper.vs, grid)
+        self._shown_fs = self._shown_surface = None
         self.pipeline.start()
         self.timer.start()
         self.session.set_step("live", StepStatus("active", "live projection running"))
@@ -195,58 +421,263 @@ class LivePage(QWidget):
             self.pipeline.freeze_surface = bool(on)
 
     def _pull(self) -> None:
-        img = self.output.take() if self.output is not None else None
-        if img is None:
+        """The GUI timer: the newest projector frame to the window and its view; the
+        newest camera frame and refined depth to theirs (each only when it changed)."""
+        img, tag = self.output.take_tagged() if self.output is not None else (None, None)
+        if img is not None:
+            win = self.controller.window
+            if win.is_open():
+                win.show(fit_1to1(img, win.size))
+            self._click_map = tag
+            self.frame_item.setImage(self._shrink_frame(img), autoLevels=False, levels=(0, 255))
+            size = img.shape[1::-1]
+            if size != self._frame_size:  # item coordinates = projector pixel edges, whatever the shrink
+                self.frame_item.setRect(QRectF(0, 0, size[0], size[1]))
+                self.vb.autoRange(padding=0)
+                self._frame_size = size
+            self.frames_shown += 1
+        p = self.pipeline
+        if p is None:
             return
-        win = self.controller.window
-        if win.is_open():
-            win.show(fit_1to1(img, win.size))
-        self.frame_item.setImage(img[..., ::-1] if img.ndim == 3 else img, autoLevels=False, levels=(0, 255))
-        self.frames_shown += 1
-        s = self.pipeline.stats() if self.pipeline is not None else None
-        if s is not None and self.frames_shown % 5 == 1:
+        self._show_camera_and_depth(p)
+        if img is not None and self.frames_shown % 5 == 1:
+            s = p.stats()
             fps = f"{s['fps']:.1f}" if s["fps"] else "-"
             lat = f"{s['latency_ms']:.0f}" if s["latency_ms"] is not None else "-"
             st = ", ".join(f"{k[:-3]} {v:.1f}" for k, v in s["stages_ms"].items() if v is not None)
             self.stats.setText(f"{fps} fps, latency {lat} ms, {s['frames']} frames ({s['dropped']} dropped); "
                                f"stages (ms): {st}" + (f"; {s['last_error']}" if s["last_error"] else ""))
 
+    def _show_camera_and_depth(self, p) -> None:
+        fs = p.last_frameset
+        if fs is not None and fs is not self._shown_fs:
+            self._shown_fs = fs
+            self.camera_item.setImage(self._shrink_camera(fs.color), autoLevels=False, levels=(0, 255))
+            size = fs.color.shape[1::-1]
+            if size != self._camera_size:
+                self.camera_item.setRect(QRectF(0, 0, size[0], size[1]))
+                self.camera_vb.autoRange(padding=0)
+                self._camera_size = size
+        surf = p.surface_mm
+        if surf is not None and surf is not self._shown_surface:
+            self._shown_surface = surf
+            d = self._shrink_depth(surf)
+            d[d <= 0] = np.nan  # no depth shows black
+            self.depth_item.setImage(d, autoLevels=False, levels=DEPTH_RANGE_MM)
+            size = surf.shape[1::-1]
+            if size != self._depth_size:
+                self.depth_item.setRect(QRectF(0, 0, size[0], size[1]))
+                self.depth_vb.autoRange(padding=0)
+                self._depth_size = size
+
+    # --- content ---------------------------------------------------------------------------
+    def set_content(self, content) -> None:
+        """Show ``content`` (anything with ``render(grid)``, :mod:`app.content`) from now on:
+        the one door for content changes (the picker, clicks, an API on top). Hands it to
+        the running pipeline; the picker follows (a :class:`~app.content.SymbolScene` that
+        is not the dots grid becomes the symbols clicks add to)."""
+        from app.content import GridContent, ImageContent, SymbolScene
+
+        if not callable(getattr(content, "render", None)):
+            raise TypeError(f"content must have a render(grid) method, got {type(content).__name__}")
+        if isinstance(content, GridContent):
+            mode = "grid"
+        elif isinstance(content, ImageContent):
+            mode = "image"
+        elif isinstance(content, DotsGrid):
+            mode = "dots"
+        elif isinstance(content, SymbolScene):
+            mode = "symbols"
+            self.symbols = list(content.symbols)
+        else:
+            mode = self._content_mode
+        self.content = content
+        self._content_mode = mode
+        self.content_combo.setCurrentIndex(self.content_combo.findData(mode))
+        if self.pipeline is not None:
+            self.pipeline.set_content(content)
+        self._update()
+        self.content_changed.emit(content)
+
+    def ask_image_path(self) -> str:
+        """The image file to project ("" = cancelled); a seam tests replace."""
+        path, _ = QFileDialog.getOpenFileName(self, "Project an image", "",
+                                              "Images (*.png *.jpg *.jpeg *.bmp *.tif *.tiff)")
+        return path
+
+    def _content_chosen(self, index: int) -> None:
+        from app.content import GridContent, ImageContent, SymbolScene, dots_scene
+
+        key = self.content_combo.itemData(index)
+        if key == "grid":
+            self.set_content(GridContent(spacing_mm=50.0))
+        elif key == "symbols":
+            self.set_content(SymbolScene(list(self.symbols)))
+        elif key == "image":
+            path = self.ask_image_path()
+            try:
+                content = ImageContent.from_file(path) if path else None
+            except ValueError as exc:
+                self.note.setText(str(exc))
+                content = None
+            if content is None:
+                self.content_combo.setCurrentIndex(self.content_combo.findData(self._content_mode))
+                return
+            self.set_content(content)
+        elif key == "dots":
+            size = self._area_size()
+            if size is None:
+                self.note.setText("the dots grid needs a calibration with a projection area")
+                self.content_combo.setCurrentIndex(self.content_combo.findData(self._content_mode))
+                return
+            self.set_content(DotsGrid(dots_scene(dots_lattice(size)).symbols))
+
+    def clear_symbols(self) -> None:
+        from app.content import SymbolScene
+
+        self.symbols = []
+        self.set_content(SymbolScene([]))
+
+    def plane_at_view_point(self, scene_pos: QPointF) -> tuple[float, float] | None:
+        """The plane position (mm) shown at a point of the projector-frame view, or None.
+
+        The view shows the pre-warped projector frame; its item coordinates are
+        projector pixel edges (the item's rect is the projector's size, whatever the
+        frame was shrunk to for display), so projector pixel u = X - 0.5 (OpenCV
+        centres). That pixel's content coordinate comes from the warp map that made the
+        frame on view, interpolated exactly as the warp upsamples it, and becomes plane
+        mm through the content grid (:func:`app.live.plane_at_projector_px`). This is
+        exact, not an approximation through the surface: content drawn at the returned
+        position is drawn at the clicked projector pixel (so it lands where the operator
+        points on the real surface), under either viewing model. The map is the
+        warper's as the frame was shown; were the pipeline to overlap frames (the next
+        frame's map made while this one is shown), it could be one frame newer than the
+        frame on view: the surface's change over one frame."""
+        from app.live import plane_at_projector_px
+
+        if self._click_map is None or self._click_map[0] is None:
+            return None
+        coarse, us, vs, grid = self._click_map
+        p = self.vb.mapSceneToView(scene_pos)
+        return plane_at_projector_px(coarse, us, vs, grid, p.x() - 0.5, p.y() - 0.5)
+
+    def _clicked(self, ev) -> None:
+        if ev.button() != Qt.MouseButton.LeftButton:
+            return
+        if self._content_mode != "symbols":
+            self.note.setText("choose 'symbols' as the content to place symbols by clicking")
+            return
+        xy = self.plane_at_view_point(ev.scenePos())
+        if xy is None:
+            self.note.setText("that point shows no content (outside the correction area, or no warp yet)")
+            return
+        self.place_symbol(xy)
+
+    def place_symbol(self, xy_mm) -> None:
+        """Add the chosen symbol (kind, size, rotation, colour) at plane ``xy_mm``."""
+        from app.content import Symbol, SymbolScene
+
+        kind = self.symbol_kind.currentText()
+        try:
+            sym = Symbol(kind, (float(xy_mm[0]), float(xy_mm[1])), float(self.symbol_size.value()),
+                         float(self.symbol_rotation.value()), tuple(self.symbol_colour.currentData()),
+                         text=self.symbol_text.text() if kind == "text" else "")
+        except ValueError as exc:
+            self.note.setText(f"cannot place it: {exc}")
+            return
+        self.set_content(SymbolScene(self.symbols + [sym]))
+        self.note.setText(f"{kind} placed at ({xy_mm[0]:.1f}, {xy_mm[1]:.1f}) mm")
+        self.symbol_placed.emit(float(xy_mm[0]), float(xy_mm[1]))
+
+    # --- viewing model ---------------------------------------------------------------------
+    def view_model(self):
+        """None (orthographic) or the :class:`~app.warp.Perspective` of the eye spin boxes."""
+        from app.warp import Perspective
+
+        if self.view_combo.currentData() != "perspective":
+            return None
+        return Perspective(tuple(float(sb.value()) for sb in self.eye))
+
+    def _view_changed(self) -> None:
+        self._update()
+        if self.pipeline is None:
+            return
+        try:
+            self.pipeline.set_view(self.view_model())
+        except ValueError as exc:
+            self.note.setText(str(exc))
+
     # --- Verify ---------------------------------------------------------------------------
-    def verify(self):
-        """Run :func:`app.evaluate.evaluate` with the session's calibration on a worker. On the
-        virtual rig the dots' landing points come from its ground truth (a rig of the same
-        surface and configuration); on real hardware this is not built yet (says so)."""
+    def verify(self, route: str = "auto"):
+        """Measure the accuracy on a worker: dots in the correction area, RMSE / mean / max
+        in mm of where they land. ``route``: ``truth`` (the virtual rig's ground truth,
+        :func:`app.evaluate.evaluate` with the session's calibration on a rig of the same
+        surface and configuration), ``camera`` (the colour camera finds the dots,
+        :func:`app.verify_camera.verify_with_camera`; live stops for it and resumes
+        after), or ``auto``: the camera on real hardware or when "with the camera" is
+        ticked, else the truth."""
+        if route not in ("auto", "truth", "camera"):
+            raise ValueError(f"route must be auto, truth or camera, got {route!r}")
         why = self.why_not()
         if why:
             self.verify_label.setText(f"Verify: {why}")
             return None
-        rig = self.controller.device.rig
-        if rig is None:
-            self.verify_label.setText("Verify on real hardware (detecting projected dots in the colour frame) is not "
-                                      "built yet; it runs on the virtual rig")
+        if self._verify_worker is not None:
             return None
-        from app.evaluate import evaluate
+        rig = self.controller.device.rig
+        if route == "auto":
+            route = "camera" if rig is None or self.verify_camera.isChecked() else "truth"
+        if route == "truth" and rig is None:
+            raise ValueError("the ground-truth route needs the virtual rig")
         from ui.workers import Worker
 
-        w = Worker(evaluate, self.session.calibration, rig.surface, method=self.method.currentText(), points=20,
-                   seed=0, config=rig.config)
+        view = self.view_model()
+        method = self.method.currentText()
+        if route == "truth":
+            from app.evaluate import evaluate
+
+            w = Worker(evaluate, self.session.calibration, rig.surface, method=method, points=20, seed=0,
+                       config=rig.config, view=view)
+            self.verify_label.setText("Verify: running (dots on the virtual rig, landing points from its ground "
+                                      "truth) ...")
+        else:
+            from app.verify_camera import verify_with_camera
+            from ui.calibration_pages import _exclusive_job, _settle
+
+            self._verify_resume_live = self.pipeline is not None
+            if self.pipeline is not None:
+                self.timer.stop()
+                self.pipeline.stop()
+                self.pipeline = None
+            ctl = self.controller
+            tee = ctl.output
+            self.output = LiveOutput(tee.size, tee.sink)
+            paused, ctl.pump = ctl.pump, None  # stopped on the worker (a read in flight can take a while)
+            job = functools.partial(verify_with_camera, method=method, points=20, seed=0, view=view,
+                                    settle_frames=_settle(ctl))
+            w = Worker(_exclusive_job, paused, job, ctl.device.source, self.output, self.session.calibration)
+            self._click_map = None
+            self.timer.start()
+            self.verify_label.setText("Verify: running (dots projected, found by the colour camera) ...")
         w.signals.returned.connect(self._verified)
         w.signals.errored.connect(self._verify_failed)
-        w.signals.finished.connect(self._verify_done)
+        w.signals.finished.connect(self._verify_done)  # a bound method: delivered on the GUI thread
         self._verify_worker = w
-        self.verify_label.setText("Verify: running (dots on the virtual rig, landing points from its ground truth) ...")
+        self._verify_route = route
         self._update()
         return w.start()
 
     def _verified(self, res) -> None:
         self.verify_result = res
         s = res.summary
+        how = "camera" if s.get("route") == "camera" else "ground truth"
         if s["rmse_mm"] is None:
-            self.verify_label.setText(f"Verify: none of the {s['n_requested']} dots was found")
+            self.verify_label.setText(f"Verify ({how}): none of the {s['n_requested']} dots was found")
             return
         self.verify_label.setText(
-            f"Verify ({s['method']}, {s['n']} of {s['n_requested']} dots, {s['surface']}): RMSE {s['rmse_mm']:.2f} mm, "
-            f"mean {s['mean_mm']:.2f} mm, max {s['max_mm']:.2f} mm ({s['error_pct']:.2f} % of the area's diagonal)")
+            f"Verify ({s['method']}, {how}, {s['n']} of {s['n_requested']} dots, {s['surface']}): RMSE "
+            f"{s['rmse_mm']:.2f} mm, mean {s['mean_mm']:.2f} mm, max {s['max_mm']:.2f} mm ({s['error_pct']:.2f} % of "
+            f"the area's diagonal)")
         p = self.verify_item
         p.clear()
         W, H = res.size_mm
@@ -265,6 +696,13 @@ class LivePage(QWidget):
 
         retire(self._verify_worker)
         self._verify_worker = None
+        if self._verify_route == "camera":
+            self.timer.stop()
+            self._pull()  # the last frame it showed
+            self.controller.resume_preview()
+            if self._verify_resume_live:
+                self._verify_resume_live = False
+                self.start()
         self._update()
         self.verify_finished.emit()
 
@@ -273,3 +711,8 @@ class LivePage(QWidget):
             self._verify_worker.done.wait(120)
         self.stop()
         self._unsubscribe()
+        # pyqtgraph's own teardown (clears each scene while every item is whole): left to
+        # the window's deletion, the scenes are cleared mid-destruction and that crashed
+        # now and then (a segfault in ~QGraphicsWidget, more likely with the colour bar)
+        for v in (self.view, self.views, self.verify_plot):
+            v.close()

@@ -1,0 +1,289 @@
+"""The Live step on the quarter-resolution virtual rig with its true calibration:
+the three live views (projector frame, refined depth with a fixed colour range,
+the camera), the content picker, symbols placed by clicking in the projector-frame
+view (checked against the rig's ground truth), the viewing model, and Verify with
+the camera (forced on the rig) against the ground-truth route. Waits are on
+signals or conditions; the file dialog is patched."""
+
+import types
+
+import cv2
+import numpy as np
+import pytest
+from PySide6.QtCore import QPointF, Qt
+from PySide6.QtTest import QTest
+from PySide6.QtWidgets import QApplication
+
+from app.content import GridContent, ImageContent, Symbol, SymbolScene
+from app.warp import Perspective
+from app.warp.geometry import invert_T, transform
+from calibration.calfile import calibration_from_json
+from ui.app import build_window
+from ui.devices_page import DEPTH_RANGE_MM
+from ui.live_page import DOTS_SPACING_MM, DotsGrid
+
+SCALE = 0.25
+
+
+def make_window(qtbot, settings, surface):
+    opts = types.SimpleNamespace(rig="sim", surface=surface, projector_screen=None, calib=None, live=False,
+                                 sim_scale=SCALE)
+    w = build_window(opts, QApplication.instance(), settings)
+    qtbot.addWidget(w)
+    w.ask_unsaved = lambda: "discard"
+    w.show()
+    return w
+
+
+@pytest.fixture(params=["plane"])
+def win(request, qtbot, settings, plane_calibration_json):
+    w = make_window(qtbot, settings, request.param)
+    with qtbot.waitSignal(w.controller.connected, timeout=60000):
+        w.devices_page.connect_button.click()
+    from ui.main_window import mark_steps_from_calibration
+
+    cal = calibration_from_json(plane_calibration_json)
+    w.session.set_calibration(cal, path="", dirty=False)
+    mark_steps_from_calibration(w.session, cal, "test")
+    w.session.set_current_step("live")
+    yield w
+    w.close()
+
+
+def area_of(page):
+    from app.surface.area import ProjectionArea
+
+    return ProjectionArea.from_calibration(page.session.calibration)
+
+
+def T_world_plane(win):
+    return win.controller.device.rig.config.T_world_color @ area_of(win.live_page).T_color_plane
+
+
+def projector_px_of_plane(win, xy):
+    """Projector pixel (u, v) of a plane point, by the rig's true projector model."""
+    cfg = win.controller.device.rig.config
+    Pw = transform(T_world_plane(win), np.array([[xy[0], xy[1], 0.0]]))
+    u, v, front = cfg.projector.project(transform(invert_T(cfg.T_world_proj), Pw))
+    assert front.all()
+    return float(u[0]), float(v[0])
+
+
+def plane_of_projector_px(win, u, v):
+    """Where projector pixel (u, v) lands, in the plane frame, by the rig's ray caster."""
+    Pw = win.controller.device.rig.truth.projector_points([u], [v])
+    return transform(invert_T(T_world_plane(win)), Pw)[0]
+
+
+def start(qtbot, page, frames=3):
+    assert page.start()
+    n = page.frames_shown
+    qtbot.waitUntil(lambda: page.frames_shown >= n + frames, timeout=60000)
+
+
+def choose_content(page, key):
+    i = page.content_combo.findData(key)
+    page.content_combo.setCurrentIndex(i)
+    page.content_combo.activated.emit(i)
+
+
+def test_live_views_projector_depth_and_camera(qtbot, win):
+    page = win.live_page
+    area = area_of(page)
+    W, H = area.size_mm
+    # a large red stop sign in the middle of the area: the camera must see it there
+    page.set_content(SymbolScene([Symbol("stop", (W / 2, H / 2), 100.0, 0.0, (0, 0, 255))]))
+    items = (page.frame_item, page.depth_item, page.camera_item)
+    start(qtbot, page, frames=4)
+    p = page.pipeline
+    p.stop()  # the threads end; the last frame, frame set and surface stay
+    page._pull()
+    out = page.output._latest
+    assert np.array_equal(page.frame_item.image, out[..., ::-1])  # shown as RGB, not shrunk at this size
+    fs = p.last_frameset
+    assert np.array_equal(page.camera_item.image, fs.color[..., ::-1])
+    d = page.depth_item.image
+    surf = p.surface_mm
+    valid = surf > 0
+    assert d.shape == surf.shape and np.array_equal(d[valid], surf[valid]) and np.isnan(d[~valid]).all()
+    # fixed levels and a colour bar over the same fixed range
+    assert tuple(page.depth_item.levels) == DEPTH_RANGE_MM and tuple(page.depth_bar.values) == DEPTH_RANGE_MM
+    assert tuple(page.frame_item.levels) == (0, 255) and tuple(page.camera_item.levels) == (0, 255)
+    assert (page.frame_item, page.depth_item, page.camera_item) == items  # one image item per view, reused
+    # the refined depth is the rig's true depth (mm) over the refined crop
+    rig = win.controller.device.rig
+    x0, y0, x1, y1 = p.depth_roi
+    truth = rig.truth.depth_mm()[y0:y1, x0:x1]
+    both = valid & (truth > 0)
+    assert both.mean() > 0.5 and np.median(np.abs(surf[both] - truth[both])) < 2.0
+    # the camera sees the stop sign where the truth puts the area's middle, and black beside it
+    Tw = T_world_plane(win)
+    pts = transform(Tw, np.array([[W / 2, H / 2, 0.0], [W * 0.08, H * 0.1, 0.0]]))
+    (uc, vc), (uo, vo) = np.round(rig.truth.color_pixels(pts)).astype(int)
+    red_in, red_out = fs.color[vc, uc].astype(int), fs.color[vo, uo].astype(int)
+    assert red_in[2] > red_in[1] + 60 and red_in[2] > red_out[2] + 60, (red_in, red_out)
+    page.stop()
+
+
+def test_click_in_the_projector_view_places_a_symbol_at_that_plane_position(qtbot, win):
+    page = win.live_page
+    W, H = area_of(page).size_mm
+    choose_content(page, "symbols")
+    assert isinstance(page.content, SymbolScene) and page.content.symbols == []
+    page.symbol_kind.setCurrentText("stop")
+    page.symbol_size.setValue(40.0)
+    page.symbol_rotation.setValue(15.0)
+    page.symbol_colour.setCurrentText("red")
+    start(qtbot, page)
+    page.freeze.setChecked(True)  # the warp map stays as it is: the frame on view and the warper agree
+    n = page.frames_shown
+    qtbot.waitUntil(lambda: page.frames_shown >= n + 2, timeout=30000)
+    view, vb = page.view, page.vb
+    u0, v0 = projector_px_of_plane(win, (0.3 * W, 0.6 * H))
+    pos = view.mapFromScene(vb.mapViewToScene(QPointF(u0 + 0.5, v0 + 0.5)))
+    with qtbot.waitSignal(page.symbol_placed, timeout=5000):
+        QTest.mouseClick(view.viewport(), Qt.MouseButton.LeftButton, Qt.KeyboardModifier.NoModifier, pos)
+    # the projector pixel actually clicked (the viewport has whole pixels), OpenCV centres
+    X = vb.mapSceneToView(view.mapToScene(pos))
+    u, v = X.x() - 0.5, X.y() - 0.5
+    assert abs(u - u0) < 2 and abs(v - v0) < 2
+    sym = page.content.symbols[-1]
+    assert (sym.kind, sym.size_mm, sym.rotation_deg, sym.color) == ("stop", 40.0, 15.0, (0, 0, 255))
+    assert page.pipeline.content is page.content
+    # 1. where the rig's own ray caster says projector pixel (u, v) lands on the plane
+    expected = plane_of_projector_px(win, u, v)
+    assert abs(expected[2]) < 1.0  # the plane rig: on the plane
+    assert np.hypot(*(np.asarray(sym.position_mm) - expected[:2])) < 1.0, (sym.position_mm, expected)
+    # 2. the warper's full-resolution map (OpenCV's bilinear) at (u, v), content px -> mm by hand
+    fm = page.pipeline.warper.full_map()
+    c = cv2.remap(fm, np.float32([[u]]), np.float32([[v]]), cv2.INTER_LINEAR)[0, 0]
+    grid = page.pipeline.grid
+    sx, sy = grid.scale
+    by_map = ((c[0] + 0.5) / sx, H - (c[1] + 0.5) / sy)
+    assert np.hypot(*(np.asarray(sym.position_mm) - by_map)) <= 1.0 / sx
+    # the next frames show the red sign at the clicked projector pixel
+    iu, iv = int(round(u)), int(round(v))
+    qtbot.waitUntil(lambda: page.output._latest[iv, iu, 2] > 200, timeout=30000)
+    assert page.output._latest[iv, iu, 0] < 60
+    # a click on a pixel that shows no content places nothing
+    corner = view.mapFromScene(vb.mapViewToScene(QPointF(1.5, 1.5)))
+    QTest.mouseClick(view.viewport(), Qt.MouseButton.LeftButton, Qt.KeyboardModifier.NoModifier, corner)
+    assert len(page.content.symbols) == 1 and "no content" in page.note.text()
+    page.clear_button.click()
+    assert page.content.symbols == [] and page.pipeline.content is page.content
+    qtbot.waitUntil(lambda: page.output._latest[iv, iu].max() == 0, timeout=30000)
+    page.stop()
+
+
+def test_content_picker_grid_image_file_and_dots(qtbot, win, tmp_path, monkeypatch):
+    from PySide6.QtWidgets import QFileDialog
+
+    page = win.live_page
+    W, H = area_of(page).size_mm
+    img = np.zeros((100, 160, 3), np.uint8)
+    img[:] = (0, 200, 0)  # green (BGR)
+    path = tmp_path / "green.png"
+    cv2.imwrite(str(path), img)
+    asked = []
+    monkeypatch.setattr(QFileDialog, "getOpenFileName",
+                        staticmethod(lambda *a, **k: (asked.append(a), (str(path), "Images"))[1]))
+    start(qtbot, page)
+    seen = []
+    page.content_changed.connect(seen.append)
+    choose_content(page, "image")
+    assert asked and isinstance(page.content, ImageContent) and page.pipeline.content is page.content
+    assert np.array_equal(page.content.image, img) and seen == [page.content]
+    u, v = (int(round(x)) for x in projector_px_of_plane(win, (W / 2, H / 2)))
+    qtbot.waitUntil(lambda: page.output._latest[v, u, 1] > 150, timeout=30000)
+    assert page.output._latest[v, u, 0] < 40 and page.output._latest[v, u, 2] < 40
+    # cancelled: the picker goes back, the content stays
+    monkeypatch.setattr(QFileDialog, "getOpenFileName", staticmethod(lambda *a, **k: ("", "")))
+    before = page.content
+    choose_content(page, "image")
+    assert page.content is before and page.content_combo.currentData() == "image"
+    choose_content(page, "grid")
+    assert isinstance(page.pipeline.content, GridContent) and page.pipeline.content.spacing_mm == 50.0
+    assert page.content_combo.currentData() == "grid"
+    choose_content(page, "dots")
+    dots = page.pipeline.content
+    assert isinstance(dots, DotsGrid)
+    xy = np.array([s.position_mm for s in dots.symbols])
+    assert len(xy) == int(W // 50) * int(H // 50)
+    assert xy[:, 0].min() > 0 and xy[:, 0].max() < W and xy[:, 1].min() > 0 and xy[:, 1].max() < H
+    steps = np.diff(np.unique(np.round(xy[:, 0], 6)))
+    assert np.allclose(steps, DOTS_SPACING_MM)
+    # the API's door: a symbol scene set from outside becomes the symbols clicks add to
+    scene = SymbolScene([Symbol("arrow", (50.0, 50.0), 30.0)])
+    page.set_content(scene)
+    assert page.content_combo.currentData() == "symbols" and page.symbols == scene.symbols
+    assert page.pipeline.content is scene
+    page.stop()
+
+
+@pytest.mark.parametrize("win", ["wavy"], indirect=True)
+def test_perspective_view_changes_the_warp_and_the_projector_frame(qtbot, win):
+    page = win.live_page
+    W, H = area_of(page).size_mm
+    start(qtbot, page)
+    p = page.pipeline
+    assert p.warper.view == p.view and type(p.view).__name__ == "Orthographic"
+    page.freeze.setChecked(True)
+    n = p.frames
+    qtbot.waitUntil(lambda: p.frames >= n + 2, timeout=30000)
+    before = page.output._latest.copy()
+    eye = (W / 2, H / 2 - 500.0, 400.0)
+    for sb, value in zip(page.eye, eye):
+        sb.setValue(value)
+    assert page.view_model() is None  # still orthographic
+    page.view_combo.setCurrentIndex(page.view_combo.findData("perspective"))
+    assert all(sb.isEnabled() for sb in page.eye)
+    qtbot.waitUntil(lambda: isinstance(p.warper.view, Perspective), timeout=30000)
+    n = p.frames
+    qtbot.waitUntil(lambda: p.frames >= n + 2, timeout=30000)
+    assert p.warper.view == Perspective(eye)
+    # each coarse node's content coordinate is where the line from the eye through its
+    # surface point meets the plane z = 0 (computed here by hand)
+    P = p.warper.coarse_plane.reshape(-1, 3)
+    c = p.warper.coarse.reshape(-1, 2).astype(np.float64)
+    ok = np.all(np.isfinite(P), axis=1) & (c[:, 0] > -1e5)
+    E = np.array(eye)
+    s = E[2] / (E[2] - P[ok, 2])
+    xy = E[:2] + s[:, None] * (P[ok, :2] - E[:2])
+    sx, sy = p.grid.scale
+    expect = np.stack([xy[:, 0] * sx - 0.5, (H - xy[:, 1]) * sy - 0.5], axis=1)
+    assert ok.sum() > 50 and np.abs(c[ok] - expect).max() < 0.01
+    shift_mm = np.hypot(*(xy - P[ok, :2]).T)
+    assert shift_mm.max() > 5.0   # the relief seen from the side moves content by millimetres
+    after = page.output._latest
+    changed = np.any(after != before, axis=-1).mean()
+    assert changed > 0.01, changed
+    page.stop()
+
+
+def test_verify_with_the_camera_on_the_rig_agrees_with_the_ground_truth(qtbot, win):
+    page = win.live_page
+    assert page.verify_camera.isVisibleTo(page)   # the virtual rig: the camera route is an option
+    start(qtbot, page)
+    page.verify_camera.setChecked(True)
+    with qtbot.waitSignal(page.verify_finished, timeout=120000):
+        page.verify_button.click()
+        assert page.pipeline is None  # live stops for it: the camera has one reader
+    cam = page.verify_result
+    assert cam is not None, page.verify_label.text()
+    s = cam.summary
+    assert s["route"] == "camera" and s["n"] >= 18 and s["rmse_mm"] < 2.0, s
+    assert "camera" in page.verify_label.text() and "RMSE" in page.verify_label.text()
+    assert page.pipeline is not None, page.note.text()  # live resumed
+    n = page.frames_shown
+    qtbot.waitUntil(lambda: page.frames_shown > n, timeout=30000)
+    page.stop()
+    with qtbot.waitSignal(page.verify_finished, timeout=120000):
+        page.verify("truth")
+    gt = page.verify_result
+    assert gt.summary.get("route") is None and np.allclose(gt.targets_mm, cam.targets_mm)
+    both = np.all(np.isfinite(gt.landed_mm), axis=1) & np.all(np.isfinite(cam.landed_mm), axis=1)
+    diff = np.linalg.norm(gt.landed_mm[both] - cam.landed_mm[both], axis=1)
+    print(f"\nVerify, camera route: {s['rmse_mm']:.3f} mm RMSE ({s['n']} dots); ground truth: "
+          f"{gt.summary['rmse_mm']:.3f} mm; per dot camera vs truth: median {np.median(diff):.3f}, "
+          f"max {diff.max():.3f} mm")
+    assert both.sum() >= 18 and diff.max() < 0.5
