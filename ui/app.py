@@ -64,6 +64,11 @@ def build_window(opts, app: QApplication, settings: QSettings | None = None) -> 
         from ui.main_window import mark_steps_from_calibration
 
         mark_steps_from_calibration(session, cal, Path(opts.calib).name)
+        win.offer_live_on_connect(opts.calib, live=opts.live)
+    else:
+        last = str(settings.value("calibration_path", "") or "")
+        if last and Path(last).is_file():
+            win.offer_live_on_connect(last)
     if note:
         win.statusBar().showMessage(note, 15000)
         win.devices_page.camera_status.setText(note)
@@ -80,16 +85,4 @@ def run_gui(opts) -> int:
         return _fail(str(exc))
     win.show()
     QTimer.singleShot(0, win.devices_page.connect_device)
-    if opts.live:
-        def go_live():
-            win.controller.open_projector()
-            win.session.set_current_step("live")
-            if not win.live_page.start():
-                win.statusBar().showMessage(f"--live: {win.live_page.why_not()}", 0)
-
-        def on_connected(_what: str) -> None:  # once, when the camera first connects
-            win.controller.connected.disconnect(on_connected)
-            QTimer.singleShot(0, go_live)
-
-        win.controller.connected.connect(on_connected)
     return app.exec()

@@ -6,7 +6,7 @@ from __future__ import annotations
 import importlib.util
 from pathlib import Path
 
-from PySide6.QtCore import QByteArray, QSettings, Qt, Signal
+from PySide6.QtCore import QByteArray, QSettings, Qt, QTimer, Signal
 from PySide6.QtGui import QAction, QColor, QKeySequence
 from PySide6.QtWidgets import (QFileDialog, QHBoxLayout, QLabel, QListWidget, QListWidgetItem, QMainWindow,
                                QMessageBox, QPushButton, QStackedWidget, QVBoxLayout, QWidget)
@@ -134,6 +134,7 @@ class MainWindow(QMainWindow):
             lambda n: self.statusBar().showMessage(f"projector screen {n} disconnected: the projector window "
                                                    f"closed (Devices: put it back when the screen returns)"))
         self._shut_down = False
+        self._startup: tuple[str, bool] | None = None
         self._refresh_sidebar()
         self._show_step(self.session.current_step)
 
@@ -187,6 +188,12 @@ class MainWindow(QMainWindow):
     def show_error(self, title: str, text: str) -> None:
         QMessageBox.warning(self, title, text)
 
+    def ask_go_live(self, text: str, mismatch: bool) -> bool:
+        """The start-up offer: go straight to Live? (No is the default when the devices differ.)"""
+        Yes, No = QMessageBox.StandardButton.Yes, QMessageBox.StandardButton.No
+        box = QMessageBox.warning if mismatch else QMessageBox.question
+        return box(self, "Go straight to Live?", text, Yes | No, No if mismatch else Yes) == Yes
+
     # --- calibration files ----------------------------------------------------------------
     def open_calibration(self, path: str | None = None) -> bool:
         path = path or self.ask_open_path()
@@ -221,6 +228,63 @@ class MainWindow(QMainWindow):
         self.settings.setValue("calibration_path", str(path))
         self.statusBar().showMessage(f"calibration saved to {path} (the previous file kept as .bak)", 10000)
         return True
+
+    # --- start-up: straight to Live --------------------------------------------------------
+    def offer_live_on_connect(self, path: str, live: bool = False) -> None:
+        """When the camera first connects: if the calibration at ``path`` has a projection
+        area, offer to go straight to Live (``live``: go without asking, the ``--live``
+        option, unless the calibration was made with another device: then ask, naming both).
+        The calibration is loaded when the operator accepts (already loaded: ``--calib``)."""
+        self._startup = (str(path), bool(live))
+        self.controller.connected.connect(self._startup_connected)
+
+    def _startup_connected(self, _what: str) -> None:
+        self.controller.connected.disconnect(self._startup_connected)
+        QTimer.singleShot(0, self.offer_live)
+
+    def offer_live(self) -> bool:
+        """See :meth:`offer_live_on_connect`; True when Live started."""
+        path, live = self._startup
+        loaded = self.session.calibration is not None and self.session.calibration_path == path
+        if loaded:
+            cal = self.session.calibration
+        else:
+            try:
+                cal = load_calibration(path)
+            except CalibrationFileError as exc:
+                self.statusBar().showMessage(f"last calibration not usable: {exc}", 15000)
+                return False
+        if self.controller.device is None:
+            return False
+        source = self.controller.device.source
+        mismatch = device_mismatch(cal.device, getattr(source, "identity", None))
+        name = Path(path).name
+        if cal.projection_area is None:
+            if loaded and (mismatch or live):
+                why = mismatch or "it has no projection area yet (step 4)"
+                self.statusBar().showMessage(f"calibration {name}: {why}", 0)
+            return False
+        if mismatch:
+            text = (f"The calibration {name} has a projection area, but {mismatch}. Content would land in the wrong "
+                    f"place with another device's calibration. Go straight to Live with it anyway?")
+        else:
+            text = (f"The calibration {name} ({path}) was made with this device "
+                    f"({describe_device(cal.device)}) and has a projection area. Go straight to Live?")
+        if (live and not mismatch) or self.ask_go_live(text, bool(mismatch)):
+            if not loaded:
+                self.session.set_calibration(cal, path=path, dirty=False)
+                mark_steps_from_calibration(self.session, cal, name)
+                self.settings.setValue("calibration_path", path)
+            self.controller.open_projector()
+            self.session.set_current_step("live")
+            if self.live_page.start():
+                if mismatch:
+                    self.statusBar().showMessage(f"Live with {name}, although {mismatch}", 0)
+                return True
+            self.statusBar().showMessage(f"cannot start Live: {self.live_page.why_not()}", 0)
+            return False
+        self.statusBar().showMessage(f"not going to Live{' (' + mismatch + ')' if mismatch else ''}", 15000)
+        return False
 
     # --- steps ----------------------------------------------------------------------------
     def _model_changed(self, ev: Event) -> None:
@@ -351,6 +415,30 @@ def mark_steps_from_calibration(session: Session, cal, source: str) -> None:
     session.set_step("projector", StepStatus("ok", f"projector model from {source}"))
     if cal.projection_area is not None:
         session.set_step("area", StepStatus("ok", f"projection area from {source}"))
+
+
+def describe_device(d: dict) -> str:
+    """``name serial S`` of a calibration's ``device`` record (or a DeviceIdentity's to_json)."""
+    name = str(d.get("name") or d.get("kind") or "unknown device")
+    serial = str(d.get("serial") or "")
+    return f"{name}, serial {serial}" if serial else f"{name}, no serial recorded"
+
+
+def device_mismatch(cal_device: dict, identity) -> str:
+    """Why a calibration does not belong to the connected device ("" when it does: the
+    serials are equal and not empty). The message names both devices."""
+    cal_device = cal_device or {}
+    if identity is None:
+        return f"the connected device does not say which it is (the calibration is for {describe_device(cal_device)})"
+    here = identity.to_json() if hasattr(identity, "to_json") else dict(identity)
+    serial = str(cal_device.get("serial") or "")
+    if not serial:
+        return (f"the calibration does not record which device it was made with; the connected device is "
+                f"{describe_device(here)}")
+    if serial != str(here.get("serial") or ""):
+        return (f"it was made with {describe_device(cal_device)} and the connected device is "
+                f"{describe_device(here)}")
+    return ""
 
 
 def device_from_settings(settings: QSettings) -> DeviceChoice | None:
