@@ -83,6 +83,14 @@ def run_gui(opts) -> int:
         win = build_window(opts, app)
     except (ValueError, CalibrationFileError) as exc:
         return _fail(str(exc))
+    if not getattr(opts, "no_api", True):
+        from app.cli_serve import auth_settings
+        try:
+            token, line = auth_settings(opts.api_host, opts.allow_remote, opts.api_auth, opts.token_file)
+        except (ValueError, PermissionError) as exc:
+            return _fail(str(exc))
+        if win.start_api(opts.api_host, opts.api_port, token, opts.api_rate):
+            print(f"omnisurface: robot API at {win.api.url}/api/v1 ({line})", flush=True)
     win.show()
     QTimer.singleShot(0, win.devices_page.connect_device)
     return app.exec()

@@ -40,14 +40,46 @@ def build_gui_parser() -> argparse.ArgumentParser:
                    help="the screen the projector is on (index in the screen list or its name)")
     p.add_argument("--live", action="store_true",
                    help="with --calib: open straight into Live with the projector window fullscreen")
+    api = p.add_argument_group("robot API (docs/robot-api.md)")
+    api.add_argument("--no-api", action="store_true", help="do not serve the robot API")
+    api.add_argument("--api-host", default="127.0.0.1", help="interface to listen on (default loopback only)")
+    api.add_argument("--api-port", type=int, default=8765)
+    api.add_argument("--allow-remote", action="store_true",
+                     help="required for a non-loopback --api-host; a bearer token is then required")
+    api.add_argument("--api-auth", action="store_true", help="require the bearer token on loopback too")
+    api.add_argument("--token-file", default=None, help="token file (default ~/.config/omnisurface/api-token)")
+    api.add_argument("--api-rate", type=float, default=50.0, help="requests per second per client")
     return p
+
+
+def serve_gui_argv(argv: list[str]) -> list[str]:
+    """``omnisurface serve ... --projector-screen X``: the GUI's options for the same job
+    (Live on that screen with the calibration, and the API as asked)."""
+    from app.cli_serve import add_serve_args
+
+    sp = argparse.ArgumentParser(prog="omnisurface serve")
+    add_serve_args(sp)
+    a = sp.parse_args(argv)
+    out = ["--calib", str(a.calib), "--rig", a.rig, "--surface", a.surface, "--sim-scale", str(a.sim_scale),
+           "--projector-screen", a.projector_screen, "--live", "--api-host", a.host, "--api-port", str(a.port),
+           "--api-rate", str(a.rate)]
+    if a.allow_remote:
+        out.append("--allow-remote")
+    if a.auth:
+        out.append("--api-auth")
+    if a.token_file is not None:
+        out += ["--token-file", str(a.token_file)]
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     # app.cli's grammar: the subcommand comes first (``omnisurface sim render ...``); a
     # word after a GUI option is that option's value (``--rig sim``)
-    if (argv and argv[0] in _subcommands()) or argv == ["--version"]:
+    if argv and argv[0] == "serve" and any(a == "--projector-screen" or a.startswith("--projector-screen=")
+                                           for a in argv):
+        argv = serve_gui_argv(argv[1:])      # a real projector is a screen: the GUI's Live with the API
+    elif (argv and argv[0] in _subcommands()) or argv == ["--version"]:
         from app.cli import main as cli_main
 
         return cli_main(argv)

@@ -88,12 +88,19 @@ class LiveOutput:
         self._latest_tag = None
         self._seq = 0
         self._taken = 0
+        #: True: every frame goes out black (the robot API's blank; the operator's Blank stops Live)
+        self.blank = False
+        self._black = None
 
     def show(self, image: np.ndarray) -> None:
         img = np.asarray(image)
         w, h = self.size
         if img.dtype != np.uint8 or img.shape[:2] != (h, w):
             raise ValueError(f"projector frame must be uint8 ({h}, {w}[, 3]), got {img.dtype} {img.shape}")
+        if self.blank:
+            if self._black is None or self._black.shape != img.shape:
+                self._black = np.zeros_like(img)
+            img = self._black
         if self.sink is not None:
             self.sink(img)
         tag = self.tag() if self.tag is not None else None
@@ -162,6 +169,10 @@ class LivePage(QWidget):
         self.controller = controller
         self.pipeline = None
         self.output: LiveOutput | None = None
+        #: set by :class:`ui.api_bridge.ApiBridge`: content changes go through it (the robot's
+        #: symbols are drawn over the operator's content), and each new LiveOutput is shown to it
+        self.content_router = None
+        self.live_output_created = None
         self.content = GridContent(spacing_mm=50.0)
         self.symbols: list = []
         self.head = QLabel("<h2>Live</h2>")
@@ -383,6 +394,8 @@ class LivePage(QWidget):
 
         tee = self.controller.output
         self.output = LiveOutput(tee.size, tee.sink)
+        if self.live_output_created is not None:
+            self.live_output_created(self.output)
         self.controller.pause_preview()  # the pipeline reads the camera now
         try:
             self.pipeline = LivePipeline(self.controller.device.source, self.output, self.session.calibration,
@@ -397,6 +410,8 @@ class LivePage(QWidget):
         self.output.tag = lambda: (warper.coarse, warper.us, warper.vs, grid)
         self._shown_fs = self._shown_surface = None
         self.pipeline.start()
+        if self.content_router is not None:
+            self.content_router(self.content)          # the robot API draws its symbols over it
         self.timer.start()
         self.session.set_step("live", StepStatus("active", "live projection running"))
         self._update()
@@ -494,7 +509,9 @@ class LivePage(QWidget):
         self.content = content
         self._content_mode = mode
         self.content_combo.setCurrentIndex(self.content_combo.findData(mode))
-        if self.pipeline is not None:
+        if self.content_router is not None:
+            self.content_router(content)
+        elif self.pipeline is not None:
             self.pipeline.set_content(content)
         self._update()
         self.content_changed.emit(content)

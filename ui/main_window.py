@@ -376,6 +376,25 @@ class MainWindow(QMainWindow):
         super().showEvent(event)
         self.devices_page.app_screen_known()
 
+    api = None
+
+    def start_api(self, host: str = "127.0.0.1", port: int = 8765, token: str | None = None,
+                  rate_per_s: float = 50.0) -> str | None:
+        """Serve the robot API (docs/robot-api.md) over the Live page; the URL, or None
+        when it cannot listen (the status bar says why; the GUI goes on without it)."""
+        from ui.api_bridge import ApiBridge
+
+        bridge = ApiBridge(self.live_page, self.controller, token=token, rate_per_s=rate_per_s)
+        try:
+            url = bridge.start(host, port)
+        except OSError as exc:
+            bridge.stop()
+            self.statusBar().showMessage(f"robot API not started: {exc}", 0)
+            return None
+        self.api = bridge
+        self.statusBar().showMessage(f"robot API at {url}/api/v1", 15000)
+        return url
+
     def closeEvent(self, event) -> None:
         if self.session.dirty:
             answer = self.ask_unsaved()
@@ -385,6 +404,8 @@ class MainWindow(QMainWindow):
         if not self._shut_down:
             self._shut_down = True
             self.save_settings()
+            if self.api is not None:
+                self.api.stop()
             self.live_page.dispose()
             for page in (self.area_page, self.projector_page, self.camera_page):
                 page.dispose()
