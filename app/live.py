@@ -13,12 +13,22 @@ Two ways to drive it:
 * :meth:`LivePipeline.step` reads one frame set and processes it (synchronous; tests
   and headless runs);
 * :meth:`LivePipeline.start` / :meth:`stop`: a reader thread keeps only the newest
-  frame set (older unprocessed ones are dropped and counted, never queued) and a
-  worker thread processes the newest one whenever it is free.
+  frame set (older unprocessed ones are dropped and counted, never queued). By
+  default (``pipelined``) two threads overlap consecutive frames: the surface thread
+  refines frame N + 1 and computes its warp's coarse map while the show thread
+  renders frame N through its own warp (fixed-point maps + remap, strip by strip)
+  and shows it; once frame N + 1's map is done, the surface thread takes strips of
+  frame N too, so both cores work all the time. The surface thread takes a frame
+  set only once the show thread has taken its last result: frames are shown in
+  order, each through its own surface, about two frame times after they were read,
+  and nothing queues between the stages. ``pipelined=False``: one worker does both
+  halves of each frame in turn (the strips on two threads).
 
-It exposes per-stage timings (median over the last frames), fps and the
-frame-to-projector latency (from the moment the frame set was read to the moment
-``show`` returned). On :class:`~app.devices.base.DeviceDisconnected` it holds the
+It exposes per-stage timings (median over the last frames), fps (frames shown per
+second) and the frame-to-projector latency (from the moment the frame set was read
+to the moment ``show`` returned; ``total_ms`` runs from the start of refinement, so
+pipelined it includes the wait for the show thread). On
+:class:`~app.devices.base.DeviceDisconnected` it holds the
 last good surface and either freezes the output (keeps the last image) or blanks it
 (``on_disconnect``); content changes are still rendered on the held surface.
 ``freeze_surface`` stops updating the surface (the warp stays as it is) while content
@@ -60,7 +70,8 @@ class LivePipeline:
 
     def __init__(self, source, projector, cal, content, area=None, refiner=None, method: str = "geometric",
                  view=None, px_per_mm: float = 5.0, step: int | None = None, on_disconnect: str = "freeze",
-                 freeze_surface: bool = False, window: int = 120, crop_depth: bool = True) -> None:
+                 freeze_surface: bool = False, window: int = 120, crop_depth: bool = True,
+                 pipelined: bool = True) -> None:
         from app.surface.area import ProjectionArea
 
         if on_disconnect not in ("freeze", "blank"):
@@ -100,11 +111,21 @@ class LivePipeline:
         self.last_frameset = None
         self._view_pending = None
         self._out = None
+        #: the frame set whose image was shown last (pipelined, one behind last_frameset
+        #: while the next is being refined)
+        self.shown_frameset = None
+        #: threaded mode: refine + warp map of the next frame on one thread while the
+        #: previous frame is rendered and shown on another (see :meth:`start`)
+        self.pipelined = bool(pipelined)
         self._thread: threading.Thread | None = None
         self._reader: threading.Thread | None = None
+        self._shower: threading.Thread | None = None
         self._stop = threading.Event()
         self._newest = None
-        self._cv = threading.Condition()
+        self._handoff = None
+        self._surface_done = False
+        self._cv = threading.Condition()          # frame sets: reader -> worker / surface thread
+        self._stage_cv = threading.Condition()    # pipelined: surface thread -> show thread
 
     # --- content ---------------------------------------------------------------------------
     @property
@@ -167,6 +188,11 @@ class LivePipeline:
     # --- one frame ---------------------------------------------------------------------------
     def process(self, frames, t_arrival: float | None = None) -> np.ndarray:
         """Refine, warp, render and show one frame set; returns the projector image."""
+        return self._show_stage(self._surface_stage(frames, t_arrival))
+
+    def _surface_stage(self, frames, t_arrival: float | None = None):
+        """Refine the depth and compute the warp's coarse map: the first half of
+        :meth:`process` (the surface thread's work when pipelined)."""
         t_arrival = time.perf_counter() if t_arrival is None else t_arrival
         t: dict[str, float] = {}
         t0 = time.perf_counter()
@@ -189,13 +215,21 @@ class LivePipeline:
         else:
             t["refine_ms"] = t["intersect_ms"] = t["upsample_ms"] = 0.0
         self.connected = True
-        return self._render_and_show(t_arrival, t, t0)
+        return frames, t_arrival, t, t0, self.warper.current_warp()
 
-    def _render_and_show(self, t_arrival: float, t: dict, t0: float | None = None) -> np.ndarray:
+    def _show_stage(self, item, threads: int | None = None) -> np.ndarray:
+        """Render the content through the frame's warp and show it: the second half of
+        :meth:`process` (the show thread's work when pipelined)."""
+        frames, t_arrival, t, t0, warp = item
+        self.shown_frameset = frames
+        return self._render_and_show(t_arrival, t, t0, warp, threads)
+
+    def _render_and_show(self, t_arrival: float, t: dict, t0: float | None = None, warp=None,
+                         threads: int | None = None) -> np.ndarray:
         t0 = time.perf_counter() if t0 is None else t0
         content = self._content_image(t)
         t1 = time.perf_counter()
-        self._out = self.warper.apply(content, dst=self._out)
+        self._out = self.warper.apply(content, dst=self._out, warp=warp, threads=threads)
         t2 = time.perf_counter()
         self.projector.show(self._out)
         t3 = time.perf_counter()
@@ -240,23 +274,36 @@ class LivePipeline:
 
     # --- threaded -------------------------------------------------------------------------------
     def start(self) -> None:
-        """Run on two threads (reader keeps the newest frame; worker processes it)."""
+        """Run on threads: a reader keeps the newest frame set; pipelined (default), a
+        surface thread refines it and computes the warp's coarse map (then helps with
+        the previous frame's strips) while a show thread renders and shows the previous
+        frame; otherwise one worker does both in turn."""
         if self._thread is not None:
             raise RuntimeError("the live pipeline is already running")
         self._stop.clear()
+        self._handoff = None
+        self._surface_done = False
+        self._shower = None
         self._reader = threading.Thread(target=self._read_loop, name="live-reader", daemon=True)
-        self._thread = threading.Thread(target=self._work_loop, name="live-worker", daemon=True)
+        if self.pipelined:
+            self._thread = threading.Thread(target=self._surface_loop, name="live-surface", daemon=True)
+            self._shower = threading.Thread(target=self._show_loop, name="live-show", daemon=True)
+        else:
+            self._thread = threading.Thread(target=self._work_loop, name="live-worker", daemon=True)
         self._reader.start()
         self._thread.start()
+        if self._shower is not None:
+            self._shower.start()
 
     def stop(self, timeout_s: float = 5.0) -> None:
         self._stop.set()
-        with self._cv:
-            self._cv.notify_all()
-        for th in (self._reader, self._thread):
+        for cv in (self._cv, self._stage_cv):
+            with cv:
+                cv.notify_all()
+        for th in (self._reader, self._thread, self._shower):
             if th is not None:
                 th.join(timeout_s)
-        self._reader = self._thread = None
+        self._reader = self._thread = self._shower = None
 
     def _read_loop(self) -> None:
         while not self._stop.is_set():
@@ -273,19 +320,65 @@ class LivePipeline:
                 if self._newest is not None:
                     self.dropped += 1          # never processed: stale, dropped
                 self._newest = (fs, time.perf_counter())
-                self._cv.notify()
+                self._cv.notify_all()
+
+    def _take_newest(self):
+        """The newest frame set (and when it was read), once one is there; None when
+        stopping or the device is gone."""
+        with self._cv:
+            while self._newest is None and not self._stop.is_set() and self.connected:
+                self._cv.wait(0.5)
+            item, self._newest = self._newest, None
+        return item
 
     def _work_loop(self) -> None:
         while not self._stop.is_set():
-            with self._cv:
-                while self._newest is None and not self._stop.is_set() and self.connected:
-                    self._cv.wait(0.5)
-                item, self._newest = self._newest, None
+            item = self._take_newest()
             if item is None:
                 if not self.connected:
                     return
                 continue
             self.process(*item)
+
+    def _surface_loop(self) -> None:
+        """Pipelined, first stage: the next frame's surface and coarse map, computed
+        while the show thread works on the previous frame. A frame set is taken only
+        once the show thread has taken the last result: the frame is the newest one at
+        that moment, and at most one finished frame waits between the stages."""
+        while not self._stop.is_set():
+            with self._stage_cv:
+                while self._handoff is not None and not self._stop.is_set():
+                    self._stage_cv.wait(0.5)
+            item = self._take_newest()
+            if item is None:
+                if not self.connected:
+                    break
+                continue
+            done = self._surface_stage(*item)
+            self.warper.help()                  # the show thread's strips of the previous frame
+            with self._stage_cv:
+                self._handoff = done
+                self._stage_cv.notify_all()
+        with self._stage_cv:
+            self._surface_done = True
+            self._stage_cv.notify_all()
+
+    def _show_loop(self) -> None:
+        """Pipelined, second stage: render and show each frame the surface thread
+        finished, in order (it never holds more than one)."""
+        while True:
+            with self._stage_cv:
+                while self._handoff is None and not self._stop.is_set() and not self._surface_done:
+                    self._stage_cv.wait(0.5)
+                done, self._handoff = self._handoff, None
+                self._stage_cv.notify_all()
+            if done is None:
+                if self._stop.is_set() or self._surface_done:
+                    return
+                continue
+            if not self.connected and self.on_disconnect == "blank":
+                continue                        # the device went away meanwhile: stay black
+            self._show_stage(done, threads=1)   # the surface thread joins in once its frame is done
 
     # --- figures ------------------------------------------------------------------------------
     def stats(self) -> dict:

@@ -180,11 +180,12 @@ class SlowProjector:
             self.shown += 1
 
 
-def test_threaded_run_drops_stale_frames(setup):
+@pytest.mark.parametrize("pipelined", [True, False])
+def test_threaded_run_drops_stale_frames(setup, pipelined):
     rig, cal, area = setup
     src = FastSource(rig.camera, [rig.camera.read() for _ in range(2)])
     proj = SlowProjector(rig.projector.size)
-    live = LivePipeline(src, proj, cal, GridContent(), area=area)
+    live = LivePipeline(src, proj, cal, GridContent(), area=area, pipelined=pipelined)
     live.start()
     try:
         t0 = time.perf_counter()
@@ -202,6 +203,101 @@ def test_threaded_run_drops_stale_frames(setup):
         live.start()
         live.start()
     live.stop()
+
+
+class PacedSource:
+    """Pre-rendered frame sets at a fixed rate, numbered; from frame ``change_at`` on
+    the second bank (the scene changed). Records when each frame was delivered."""
+
+    def __init__(self, inner, before, after, change_at, period_s):
+        self.inner, self.before, self.after = inner, before, after
+        self.change_at, self.period_s = change_at, period_s
+        self.count = 0
+        self.delivered = {}
+        self.next_t = None
+        self.identity, self.color_model, self.depth_model = inner.identity, inner.color_model, inner.depth_model
+        self.T_color_depth, self.depth_unit_mm = inner.T_color_depth, inner.depth_unit_mm
+
+    def read(self, timeout_s=1.0):
+        now = time.perf_counter()
+        self.next_t = now if self.next_t is None else self.next_t
+        if self.next_t > now:
+            time.sleep(self.next_t - now)
+        self.next_t += self.period_s
+        bank = self.after if self.count >= self.change_at else self.before
+        fs = bank[self.count % len(bank)]
+        out = FrameSet(fs.color, fs.depth_raw, fs.depth_unit_mm, fs.color_timestamp_ms, fs.depth_timestamp_ms,
+                       self.count, self.count)
+        self.delivered[self.count] = time.perf_counter()
+        self.count += 1
+        return out
+
+    def close(self):
+        pass
+
+
+class RecordingProjector:
+    """Keeps (depth frame number, time shown, image) of every frame the pipeline shows."""
+
+    def __init__(self, size):
+        self.size = size
+        self.live = None
+        self.shown = []
+
+    def show(self, image):
+        fs = self.live.shown_frameset if self.live is not None else None
+        self.shown.append((None if fs is None else fs.depth_frame_number, time.perf_counter(), image.copy()))
+
+
+def test_pipelined_run_shows_frames_in_order_and_follows_a_change_within_two_frames(setup):
+    rig, cal, area = setup
+    T_world_plane = rig.config.T_world_color @ area.T_color_plane
+    W, H = area.size_mm
+    before = [rig.camera.read() for _ in range(3)]
+    rig.place_board("chess:5x4:20", board_pose(T_world_plane, W / 2 - 50, H / 2 + 40, 80.0))
+    try:
+        after = [rig.camera.read() for _ in range(3)]
+    finally:
+        rig.set_board(None)
+    # what the synchronous pipeline shows without and with the board
+    ref = {}
+    for name, bank in (("before", before), ("after", after)):
+        p = LivePipeline(FastSource(rig.camera, bank), RecordingProjector(rig.projector.size), cal, GridContent(),
+                         area=area)
+        for _ in range(4):
+            p.step()
+        ref[name] = p.last_frame.copy()
+    changed = np.any(np.abs(ref["before"].astype(int) - ref["after"].astype(int)) > 40, axis=2)
+    assert changed.sum() > 200                       # the board moves the grid lines
+
+    def looks_like(img):
+        d = {k: np.abs(img.astype(int) - v.astype(int))[changed].mean() for k, v in ref.items()}
+        return min(d, key=d.get)
+
+    K = 12
+    src = PacedSource(rig.camera, before, after, change_at=K, period_s=0.03)
+    proj = RecordingProjector(rig.projector.size)
+    live = LivePipeline(src, proj, cal, GridContent(), area=area)
+    assert live.pipelined
+    proj.live = live
+    live.start()
+    try:
+        t0 = time.perf_counter()
+        while src.count < K + 8 and time.perf_counter() - t0 < 20:
+            time.sleep(0.01)
+    finally:
+        live.stop()
+    nums = [n for n, _, _ in proj.shown]
+    assert len(nums) >= K and None not in nums
+    assert all(a < b for a, b in zip(nums[:-1], nums[1:]))          # in order, none twice
+    # every image shown once frame K + 2 was delivered comes from frame K or later and
+    # shows the board; the frames before K show the surface without it
+    late = [(n, img) for n, t, img in proj.shown if t > src.delivered[K + 2]]
+    assert late and all(n >= K for n, _ in late)
+    assert all(looks_like(img) == "after" for _, img in late)
+    assert all(looks_like(img) == "before" for n, _, img in proj.shown if 3 <= n < K)
+    s = live.stats()
+    assert s["frames"] == len(proj.shown) and s["latency_ms"] < 2 * 30.0
 
 
 def test_demo_command_writes_its_pictures(tmp_path, capsys):

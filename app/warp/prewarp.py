@@ -127,6 +127,71 @@ class _Warp:
         self.crop = crop
 
 
+class _StripJob:
+    """The strips of one :meth:`_MapBase.apply`, taken one by one by the threads that
+    work on it (``next`` on a shared iterator: each strip is done exactly once)."""
+
+    def __init__(self, warper: "_MapBase", warp: _Warp, strips: list, m1, m2, content, dst) -> None:
+        self.warper, self.warp, self.strips = warper, warp, strips
+        self.m1, self.m2, self.content, self.dst = m1, m2, content, dst
+        self._next = iter(range(len(strips)))
+        self._left = len(strips)
+        self._lock = threading.Lock()
+        self._done = threading.Event()
+        self.error: BaseException | None = None
+        if not strips:
+            self._done.set()
+
+    def wait(self) -> None:
+        self._done.wait()
+        if self.error is not None:
+            raise self.error
+
+    def run(self) -> tuple[float, float]:
+        """Make (and remap) strips until none is left; this thread's time (s) making maps
+        and remapping."""
+        w, warp = self.warper, self.warp
+        s = w.step
+        x0, x1 = warp.crop[:2]
+        wc = x1 - x0
+        width = warp.sub.shape[1] * s
+        buf = w._scratch((max(1, int(w.strip_cells)) + 2) * s, width)
+        try:
+            t_up, t_remap = self._run(buf, width, wc)
+        except BaseException as exc:          # a strip failed: the waiting apply raises it
+            self.error = exc
+            self._done.set()
+            raise
+        return t_up, t_remap
+
+    def _run(self, buf, width: int, wc: int) -> tuple[float, float]:
+        pc = time.perf_counter
+        warp, s = self.warp, self.warper.step
+        m1, m2, content, dst = self.m1, self.m2, self.content, self.dst
+        t_up = t_remap = 0.0
+        for i in self._next:
+            if self.error is not None:
+                break
+            r0, r1, j0, j1 = self.strips[i]
+            t0 = pc()
+            n = (j1 - j0 + 1) * s
+            up = buf[:n]
+            cv2.resize(warp.sub[j0:j1 + 1], (width, n), dst=up, interpolation=cv2.INTER_LINEAR)
+            a = s + r0 - j0 * s
+            cv2.convertMaps(up[a:a + r1 - r0, s:s + wc], None, cv2.CV_16SC2, dstmap1=m1[r0:r1], dstmap2=m2[r0:r1])
+            t1 = pc()
+            if content is not None:
+                cv2.remap(content, m1[r0:r1], m2[r0:r1], cv2.INTER_LINEAR, dst=dst[r0:r1],
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            t_up += t1 - t0
+            t_remap += pc() - t1
+            with self._lock:
+                self._left -= 1
+                if self._left == 0:
+                    self._done.set()
+        return t_up, t_remap
+
+
 class _MapBase:
     """Shared machinery: the coarse map -> fixed-point full-resolution maps -> remap.
 
@@ -167,7 +232,8 @@ class _MapBase:
         self._warp: _Warp | None = None    # the last update's warp
         self._maps_of: _Warp | None = None  # the warp the kept fixed-point maps belong to
         self._map1 = self._map2 = None      # fixed-point maps of the warp's crop
-        self._strip_bufs: dict[int, np.ndarray] = {}   # scratch per strip thread
+        self._tls = threading.local()      # each strip thread's scratch buffer
+        self._job = None                   # the strips of the apply in progress (see help())
         #: threads that share the strips (None: 2, or 1 where OpenCV runs on one thread)
         self.threads: int | None = None
         self._full_cache = None            # (warp, full float map)
@@ -232,24 +298,28 @@ class _MapBase:
             self._map2 = np.empty(shape, np.uint16)
         return self._map1, self._map2
 
-    def _make_maps(self, warp: _Warp, content=None, dst=None) -> None:
+    def _make_maps(self, warp: _Warp, content=None, dst=None, threads: int | None = None) -> None:
         """The fixed-point maps of ``warp`` into the kept buffers; with ``content``, each
         strip is also resampled into ``dst`` (the crop of the projector image) at once.
-        The strips are shared out over :attr:`threads` threads (the caller and helpers;
-        OpenCV releases the GIL), each with its own scratch buffer."""
+        The strips are handed out one at a time to whoever works on them: the caller,
+        ``threads - 1`` helper threads, and any thread that calls :meth:`help` meanwhile
+        (OpenCV releases the GIL); each thread has its own scratch buffer."""
         m1, m2 = self._map_buffers(warp)
         x0, x1, y0, y1 = warp.crop
         t_up = t_remap = 0.0
         if x1 <= x0 or y1 <= y0:
             pass
         elif self._aligned:
-            strips = list(self._strips(warp))
-            n = max(1, min(self._n_threads(), len(strips)))
-            jobs = [_strip_pool(n).submit(self._run_strips, warp, strips[k::n], k, m1, m2, content, dst)
-                    for k in range(1, n)]
-            t_up, t_remap = self._run_strips(warp, strips[0::n], 0, m1, m2, content, dst)
-            for j in jobs:
-                j.result()
+            job = _StripJob(self, warp, list(self._strips(warp)), m1, m2, content, dst)
+            self._job = job
+            try:
+                n = max(1, min(self._n_threads() if threads is None else int(threads), len(job.strips)))
+                for _ in range(n - 1):
+                    _strip_pool(n).submit(job.run)
+                t_up, t_remap = job.run()
+                job.wait()
+            finally:
+                self._job = None
         else:
             pc = time.perf_counter
             t0 = pc()
@@ -265,35 +335,26 @@ class _MapBase:
         if content is not None:
             self.timings["remap_ms"] = 1000.0 * t_remap
 
+    def help(self) -> bool:
+        """Work on the strips of an :meth:`apply` running on another thread, if there is
+        one, until none is left (the live pipeline's surface thread does this once its
+        own frame is done); False when there was nothing to do."""
+        job = self._job
+        if job is None:
+            return False
+        job.run()
+        return True
+
     def _n_threads(self) -> int:
         n = self.threads if self.threads is not None else min(2, cv2.getNumThreads())
         return max(1, int(n))
 
-    def _run_strips(self, warp: _Warp, strips, slot: int, m1, m2, content, dst) -> tuple[float, float]:
-        pc = time.perf_counter
-        s = self.step
-        x0, x1 = warp.crop[:2]
-        wc = x1 - x0
-        width = warp.sub.shape[1] * s
-        rows = (max(1, int(self.strip_cells)) + 2) * s
-        buf = self._strip_bufs.get(slot)
+    def _scratch(self, rows: int, width: int) -> np.ndarray:
+        buf = getattr(self._tls, "buf", None)
         if buf is None or buf.shape[0] < rows or buf.shape[1] != width:
-            buf = self._strip_bufs[slot] = np.empty((rows, width, 2), np.float32)
-        t_up = t_remap = 0.0
-        for r0, r1, j0, j1 in strips:
-            t0 = pc()
-            n = (j1 - j0 + 1) * s
-            up = buf[:n]
-            cv2.resize(warp.sub[j0:j1 + 1], (width, n), dst=up, interpolation=cv2.INTER_LINEAR)
-            a = s + r0 - j0 * s
-            cv2.convertMaps(up[a:a + r1 - r0, s:s + wc], None, cv2.CV_16SC2, dstmap1=m1[r0:r1], dstmap2=m2[r0:r1])
-            t1 = pc()
-            if content is not None:
-                cv2.remap(content, m1[r0:r1], m2[r0:r1], cv2.INTER_LINEAR, dst=dst[r0:r1],
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-            t_up += t1 - t0
-            t_remap += pc() - t1
-        return t_up, t_remap
+            buf = self._tls.buf = np.empty((rows, width, 2), np.float32)
+        return buf
+
 
     @property
     def map1(self):
@@ -313,10 +374,19 @@ class _MapBase:
             self._make_maps(warp)
         return self._map1, self._map2
 
-    def apply(self, content: np.ndarray, dst: np.ndarray | None = None) -> np.ndarray:
-        """The projector image: ``content`` (the grid's size) resampled through the map;
-        black outside the part of the projector image that can show content."""
-        warp = self._warp
+    def current_warp(self) -> _Warp | None:
+        """The last update's warp (opaque): hand it to :meth:`apply` on another thread
+        to show exactly that frame's warp while this one is already updating."""
+        return self._warp
+
+    def apply(self, content: np.ndarray, dst: np.ndarray | None = None, warp: _Warp | None = None,
+              threads: int | None = None) -> np.ndarray:
+        """The projector image: ``content`` (the grid's size) resampled through the map
+        (``warp``: one from :meth:`current_warp`; default the last update's); black
+        outside the part of the projector image that can show content. ``threads``:
+        threads that make a new warp's strips (default :attr:`threads`; other threads
+        may join through :meth:`help`)."""
+        warp = self._warp if warp is None else warp
         if warp is None:
             raise RuntimeError("no warp yet: call update() with a surface first")
         gw, gh = self.grid.size_px
@@ -334,7 +404,7 @@ class _MapBase:
         dst[y0:y1, x1:] = 0
         if x1 > x0 and y1 > y0:
             if self._maps_of is not warp:
-                self._make_maps(warp, content, dst[y0:y1, x0:x1])
+                self._make_maps(warp, content, dst[y0:y1, x0:x1], threads)
             else:
                 t0 = time.perf_counter()
                 cv2.remap(content, self._map1, self._map2, cv2.INTER_LINEAR, dst=dst[y0:y1, x0:x1],

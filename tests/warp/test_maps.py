@@ -135,3 +135,43 @@ def test_apply_on_one_thread_while_update_runs_on_another():
         stop.set()
         th.join()
     assert seen == {0, 1}
+
+
+def test_strip_job_shared_by_threads_does_each_strip_once_and_raises_a_strip_failure():
+    from app.warp.prewarp import _StripJob
+
+    cal = make_cal()
+    grid = ContentGrid.for_area(AREA.size_mm, 2.0)
+    w = GeometricWarper(cal, AREA, grid, step=5)
+    w.strip_cells = 1
+    w.update(wavy_depth(cal))
+    rng = np.random.default_rng(6)
+    content = (rng.random((grid.size_px[1], grid.size_px[0], 3)) * 255).astype(np.uint8)
+    ref = w.apply(content, threads=1).copy()
+    warp = w.current_warp()
+    x0, x1, y0, y1 = warp.crop
+    strips = list(w._strips(warp))
+    assert len(strips) > 10
+    m1 = np.zeros_like(w.map1)
+    m2 = np.zeros_like(w.map2)
+    dst = np.zeros_like(ref)
+    job = _StripJob(w, warp, strips, m1, m2, content, dst[y0:y1, x0:x1])
+    done = []
+    ths = [threading.Thread(target=lambda: done.append(job.run())) for _ in range(3)]
+    for th in ths:
+        th.start()
+    job.run()
+    job.wait()
+    for th in ths:
+        th.join()
+    assert len(done) == 3
+    assert np.array_equal(dst, ref) and np.array_equal(m1, w.map1) and np.array_equal(m2, w.map2)
+    # help() with no apply running has nothing to do
+    assert w.help() is False
+    # a strip that fails (here: map buffers too short, so a strip's maps are empty) is
+    # raised by the thread that ran it and by wait(), which does not hang
+    bad = _StripJob(w, warp, strips, m1[:3], m2[:3], content, dst[y0:y1, x0:x1])
+    with pytest.raises(cv2.error):
+        bad.run()
+    with pytest.raises(cv2.error):
+        bad.wait()
