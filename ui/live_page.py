@@ -230,9 +230,9 @@ class LivePage(QWidget):
         self.verify_label.setWordWrap(True)
         self.verify_plot = pg.GraphicsLayoutWidget()
         self.verify_plot.setBackground("k")
-        self.verify_item = self.verify_plot.addPlot(title="Verify, plane frame (mm): o target, x landed")
+        self.verify_item = self.verify_plot.addPlot(title="Verify, plane (mm): o target, x landed")
         self.verify_item.setAspectLocked(True)
-        self.verify_plot.setFixedWidth(300)
+        self.verify_plot.setMinimumWidth(240)
         self.verify_result = None
         self._verify_worker = None
         self._verify_resume_live = False
@@ -295,8 +295,10 @@ class LivePage(QWidget):
         v.addWidget(QLabel("Pre-warped projector frame (symbols mode: click to place) | camera | refined depth:"))
         views = QHBoxLayout()
         views.addWidget(self.view, 3)
-        views.addWidget(self.views, 2)
-        views.addWidget(self.verify_plot)
+        right = QVBoxLayout()
+        right.addWidget(self.views, 3)
+        right.addWidget(self.verify_plot, 2)
+        views.addLayout(right, 2)
         v.addLayout(views, 1)
         v.addWidget(self.stats)
         v.addWidget(self.verify_label)

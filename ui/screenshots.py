@@ -116,8 +116,15 @@ def main(argv: list[str] | None = None) -> int:
         app.processEvents()
         calibrate_through_the_pages(key)
         if key == "live":
+            from app.content import Symbol, SymbolScene
+
+            lp = win.live_page
+            W, H = lp._area_size()
+            lp.set_content(SymbolScene([Symbol("arrow", (W * 0.25, H * 0.5), 80.0, 30.0, (0, 255, 255)),
+                                        Symbol("target", (W * 0.6, H * 0.55), 70.0, 0.0, (255, 255, 255)),
+                                        Symbol("text", (W * 0.6, H * 0.2), 25.0, 0.0, (0, 255, 0), text="Omnisurface")]))
             win.live_page.start()
-            spin_until(lambda: win.live_page.frames_shown >= 4)
+            spin_until(lambda: win.live_page.frames_shown >= 12)  # enough frames for the fps
             win.live_page._pull()
             win.live_page.stop()
             win.live_page.verify()
