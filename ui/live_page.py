@@ -492,7 +492,8 @@ class LivePage(QWidget):
         """Show ``content`` (anything with ``render(grid)``, :mod:`app.content`) from now on:
         the one door for content changes (the picker, clicks, an API on top). Hands it to
         the running pipeline; the picker follows (a :class:`~app.content.SymbolScene` that
-        is not the dots grid becomes the symbols clicks add to)."""
+        is not the dots grid becomes the symbols clicks add to). Call it on the GUI
+        thread (it updates the picker); from another thread, through a queued signal."""
         from app.content import GridContent, ImageContent, SymbolScene
 
         if not callable(getattr(content, "render", None)):
