@@ -105,7 +105,8 @@ class _NullProjector:
 
 
 def run_live(cal, area, scene, depth_raw: list, unit_mm: float, frames: int, method: str = "geometric",
-             pipelined: bool = True, step: int | None = None, camera_fps: float = 250.0) -> dict:
+             pipelined: bool = True, step: int | None = None, camera_fps: float = 250.0,
+             crop_depth: bool = True) -> dict:
     """The live pipeline itself (:class:`app.live.LivePipeline`, threaded, ``pipelined``
     or not) on a camera delivering ``camera_fps`` frames per second, until it has shown
     ``frames`` frames: frames shown per second, the median latency (frame read ->
@@ -116,7 +117,7 @@ def run_live(cal, area, scene, depth_raw: list, unit_mm: float, frames: int, met
     src = _BankSource(cal, depth_raw, unit_mm, 1.0 / camera_fps)
     proj = _NullProjector(cal.projector.size)
     live = LivePipeline(src, proj, cal, scene, area=area, refiner=DepthRefiner(mode="default"), method=method,
-                        step=step, pipelined=pipelined, window=max(120, min(frames, 5000)))
+                        step=step, pipelined=pipelined, window=max(120, min(frames, 5000)), crop_depth=crop_depth)
     live.start()
     try:
         t0 = time.perf_counter()
@@ -210,11 +211,11 @@ def run_bench(frames: int = 10000, surface: str = "wavy", method: str = "geometr
     if n_live > 0:
         say(f"the live pipeline (threaded, pipelined) for {n_live} frames from a 250 fps camera ...")
         live = run_live(cal, area, scene, raw_bank, float(cal.depth_unit_mm), n_live, method=method,
-                        step=warper.step)
+                        step=warper.step, crop_depth=crop_depth)
         n90 = max(1, min(n_live, 900))
         say(f"... and {n90} frames from a 90 fps camera (the D435's top depth rate) ...")
         live_90 = run_live(cal, area, scene, raw_bank, float(cal.depth_unit_mm), n90, method=method,
-                           step=warper.step, camera_fps=90.0)
+                           step=warper.step, camera_fps=90.0, crop_depth=crop_depth)
         live["rss_end_mb"] = round(_rss_mb(), 1)
     return {
         "frame_ms": f,
@@ -224,6 +225,8 @@ def run_bench(frames: int = 10000, surface: str = "wavy", method: str = "geometr
         # + warp map of frame N + 1 on one thread while frame N is remapped and shown on
         # another); without a live run, one frame after the other (1000 / frame_ms)
         "fps": live["fps"] if live else 1000.0 / f,
+        "fps_definition": ("frames per second shown by the live pipeline (LivePipeline.start, threaded, "
+                           "pipelined), fed by a 250 fps camera" if live else "1000 / frame_ms (no live run)"),
         "fps_serial": 1000.0 / f,
         "stages_ms": {k: float(np.median(v)) for k, v in stage.items()},
         "frame_ms_p90": float(np.percentile(frame_ms, 90)),

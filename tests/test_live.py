@@ -300,6 +300,22 @@ def test_pipelined_run_shows_frames_in_order_and_follows_a_change_within_two_fra
     assert s["frames"] == len(proj.shown) and s["latency_ms"] < 2 * 30.0
 
 
+def test_bench_live_run_counts_the_frames_the_pipeline_shows(setup):
+    from app.bench import run_live
+
+    rig, cal, area = setup
+    raw = [rig.render_depth() for _ in range(2)]
+    for pipelined in (True, False):
+        r = run_live(cal, area, GridContent(), raw, float(cal.depth_unit_mm), 40, pipelined=pipelined,
+                     camera_fps=500.0)
+        assert r["frames"] == 40 and r["pipelined"] is pipelined
+        assert r["fps"] > 0 and r["latency_ms"] > 0
+        # the camera's frames were shown (10 of warm-up, then 40), dropped as stale, or
+        # still in flight when it stopped
+        assert r["camera_frames"] >= 50 + r["dropped"]
+        assert r["stages_ms"]["remap_ms"] is not None
+
+
 def test_demo_command_writes_its_pictures(tmp_path, capsys):
     import json
 
