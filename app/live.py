@@ -124,6 +124,7 @@ class LivePipeline:
         self._newest = None
         self._handoff = None
         self._surface_done = False
+        self._surface_busy = False
         self._cv = threading.Condition()          # frame sets: reader -> worker / surface thread
         self._stage_cv = threading.Condition()    # pipelined: surface thread -> show thread
 
@@ -354,7 +355,11 @@ class LivePipeline:
                 if not self.connected:
                     break
                 continue
-            done = self._surface_stage(*item)
+            self._surface_busy = True
+            try:
+                done = self._surface_stage(*item)
+            finally:
+                self._surface_busy = False
             self.warper.help()                  # the show thread's strips of the previous frame
             with self._stage_cv:
                 self._handoff = done
@@ -378,7 +383,10 @@ class LivePipeline:
                 continue
             if not self.connected and self.on_disconnect == "blank":
                 continue                        # the device went away meanwhile: stay black
-            self._show_stage(done, threads=1)   # the surface thread joins in once its frame is done
+            # the strips: alone while the surface thread refines the next frame (it joins in
+            # once that is done), with a helper thread while it waits for the camera
+            busy = self._surface_busy or self._newest is not None
+            self._show_stage(done, threads=1 if busy else None)
 
     # --- figures ------------------------------------------------------------------------------
     def stats(self) -> dict:
