@@ -58,7 +58,7 @@ class GuiTarget(ProjectionTarget):
         self._blank = bool(on)
         out = self.page.output
         if out is not None:
-            out.blank = self._blank
+            out.set_blank(self._blank)
 
     @property
     def blank(self) -> bool:
@@ -110,3 +110,10 @@ class ApiBridge:
     def stop(self) -> None:
         self.service.stop()
         self.page.content_router = None
+        self.page.live_output_created = None
+        for sig, slot in ((self.target.controller.projector_lost, self._lost),
+                          (self.target.controller.projector_back, self._back)):
+            try:
+                sig.disconnect(slot)
+            except (RuntimeError, TypeError):
+                pass

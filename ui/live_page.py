@@ -91,23 +91,33 @@ class LiveOutput:
         #: True: every frame goes out black (the robot API's blank; the operator's Blank stops Live)
         self.blank = False
         self._black = None
+        self._show_lock = threading.Lock()
 
     def show(self, image: np.ndarray) -> None:
         img = np.asarray(image)
         w, h = self.size
         if img.dtype != np.uint8 or img.shape[:2] != (h, w):
             raise ValueError(f"projector frame must be uint8 ({h}, {w}[, 3]), got {img.dtype} {img.shape}")
-        if self.blank:
-            if self._black is None or self._black.shape != img.shape:
-                self._black = np.zeros_like(img)
-            img = self._black
-        if self.sink is not None:
-            self.sink(img)
-        tag = self.tag() if self.tag is not None else None
-        with self._lock:
-            self._latest = img
-            self._latest_tag = tag
-            self._seq += 1
+        with self._show_lock:         # set_blank's black frame is never followed by an older one
+            if self.blank:
+                if self._black is None or self._black.shape != img.shape:
+                    self._black = np.zeros_like(img)
+                img = self._black
+            if self.sink is not None:
+                self.sink(img)
+            tag = self.tag() if self.tag is not None else None
+            with self._lock:
+                self._latest = img
+                self._latest_tag = tag
+                self._seq += 1
+
+    def set_blank(self, on: bool) -> None:
+        """Blank (or not) from now on; blanking shows black at once (a frozen output too)."""
+        with self._show_lock:
+            self.blank = bool(on)
+        if on:
+            w, h = self.size
+            self.show(np.zeros((h, w, 3), np.uint8))
 
     def take_tagged(self):
         """(frame, tag) if a frame arrived since the last take, else (None, None)."""

@@ -74,7 +74,7 @@ def hex_to_bgr(color: str | None, default=(255, 255, 255)) -> tuple[int, int, in
     return (b, g, r)
 
 
-def decode_image(b64: str, max_bytes: int, what: str = "image") -> np.ndarray:
+def decode_image(b64: str, max_bytes: int, what: str = "image", max_pixels: int | None = None) -> np.ndarray:
     """A base64 PNG/JPEG as BGR uint8, refusing what is not an image or too large."""
     try:
         raw = base64.b64decode(b64, validate=True)
@@ -87,8 +87,9 @@ def decode_image(b64: str, max_bytes: int, what: str = "image") -> np.ndarray:
     buf = np.frombuffer(raw, np.uint8)
     # read the header first so a small file claiming a huge image is refused before decoding
     ok, w, h = _image_size(raw)
-    if not ok or w * h > LIMITS["image_pixels"]:
-        raise RequestError(f"{what}: {w}x{h} px is more than the limit of {LIMITS['image_pixels']} pixels"
+    max_pixels = max_pixels or LIMITS["image_pixels"]
+    if not ok or w * h > max_pixels:
+        raise RequestError(f"{what}: {w}x{h} px is more than the limit of {max_pixels} pixels"
                            if ok else f"{what}: cannot read its size", status=413 if ok else 422)
     img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
     if img is None or img.size == 0:
@@ -104,6 +105,9 @@ def _image_size(raw: bytes) -> tuple[bool, int, int]:
         while i + 9 < len(raw):
             if raw[i] != 0xFF:
                 return False, 0, 0
+            if raw[i + 1] == 0xFF:          # fill byte
+                i += 1
+                continue
             marker = raw[i + 1]
             seg = int.from_bytes(raw[i + 2:i + 4], "big")
             if marker in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF):
@@ -169,7 +173,12 @@ def prepare(spec: dict, T_plane_robot: np.ndarray | None = None) -> Prepared:
         center = to_plane([spec["position_mm"]])[0]
     image = None
     if kind == "image":
-        image = decode_image(spec["image_base64"], LIMITS["symbol_image_bytes"], "image_base64")
+        image = decode_image(spec["image_base64"], LIMITS["symbol_image_bytes"], "image_base64",
+                             max_pixels=LIMITS["symbol_image_pixels"])
+        k = 1024.0 / max(image.shape[:2])
+        if k < 1:                           # kept small: a symbol never needs more on the content grid
+            image = cv2.resize(image, (max(1, round(image.shape[1] * k)), max(1, round(image.shape[0] * k))),
+                               interpolation=cv2.INTER_AREA)
         if not isinstance(s, list):          # width given: keep the image's aspect
             wh = (wh[0], wh[0] * image.shape[0] / image.shape[1])
     ttl = spec.get("ttl_s")
@@ -345,11 +354,17 @@ class RobotScene:
             raise RequestError(f"the scene would cover the correction area {cost:.1f} times over (limit "
                                f"{DRAW_BUDGET_AREAS:g}): use fewer or smaller symbols", status=409)
 
+    def _check_images(self, entries) -> None:
+        n = sum(1 for p in entries if p.kind == "image")
+        if n > LIMITS["image_symbols"]:
+            raise RequestError(f"at most {LIMITS['image_symbols']} image symbols in a scene", status=409)
+
     def put(self, sid: str, spec: dict, owner: str, now: float) -> int:
         p = prepare(spec, self.T_plane_robot)
         with self._lock:
             if sid not in self.symbols and len(self.symbols) >= LIMITS["symbols"]:
                 raise RequestError(f"the scene holds {LIMITS['symbols']} symbols already (the limit)", status=409)
+            self._check_images([e.prepared for k, e in self.symbols.items() if k != sid] + [p])
             self._check_budget([e.prepared for k, e in self.symbols.items() if k != sid] + [p])
             self.symbols[sid] = Entry(p, owner, now + p.ttl_s if p.ttl_s is not None else None)
             return self._bump()
@@ -363,10 +378,38 @@ class RobotScene:
             except RequestError as exc:
                 raise RequestError(f"symbols.{sid}: {exc}", status=exc.status) from None
         self._check_budget(list(prepared.values()))
+        self._check_images(list(prepared.values()))
         with self._lock:
             self.symbols = {sid: Entry(p, owner, now + p.ttl_s if p.ttl_s is not None else None)
                             for sid, p in prepared.items()}
             return self._bump()
+
+    def put_many(self, specs: dict, owner: str, now: float, prefix: str = "") -> int:
+        """Add or replace these symbols (all checked first) and keep every other one as
+        it is; with ``prefix``, symbols whose id starts with it and are not in ``specs``
+        are removed (the registration marks)."""
+        prepared = {sid: prepare(spec, self.T_plane_robot) for sid, spec in specs.items()}
+        with self._lock:
+            kept = {sid: e for sid, e in self.symbols.items()
+                    if sid not in prepared and not (prefix and sid.startswith(prefix))}
+            if len(kept) + len(prepared) > LIMITS["symbols"]:
+                raise RequestError(f"the scene would hold more than {LIMITS['symbols']} symbols", status=409)
+            self._check_budget([e.prepared for e in kept.values()] + list(prepared.values()))
+            kept.update({sid: Entry(p, owner, now + p.ttl_s if p.ttl_s is not None else None)
+                         for sid, p in prepared.items()})
+            self.symbols = kept
+            return self._bump()
+
+    def remove_prefix(self, prefix: str) -> int:
+        with self._lock:
+            gone = [sid for sid in self.symbols if sid.startswith(prefix)]
+            for sid in gone:
+                del self.symbols[sid]
+            return self._bump() if gone else self.version
+
+    def invalidate(self) -> None:
+        """Draw everything again on the next render (the base content changed)."""
+        self._steady_cache = None
 
     def delete(self, sid: str) -> int:
         with self._lock:
@@ -393,6 +436,8 @@ class RobotScene:
                 if timeout_s <= 0:
                     self.heartbeats.pop(owner, None)
                     return
+                if owner not in self.heartbeats and len(self.heartbeats) >= LIMITS["heartbeat_clients"]:
+                    raise RequestError(f"at most {LIMITS['heartbeat_clients']} clients with a heartbeat", status=409)
                 self.heartbeats[owner] = [float(timeout_s), now]
             elif owner in self.heartbeats:
                 self.heartbeats[owner][1] = now
@@ -450,7 +495,7 @@ class RobotScene:
             entries = list(self.symbols.items())
             image = self.image
         cache = self._steady_cache
-        if cache is not None and cache[0] == (version, grid.size_px, id(base)):
+        if cache is not None and cache[0] == (version, grid.size_px) and cache[2] is base:
             steady = cache[1]
         else:
             if image is not None:
@@ -463,7 +508,7 @@ class RobotScene:
             for sid, e in entries:
                 if e.prepared.blink_hz == 0:
                     self._draw_safe(steady, grid, sid, e)
-            self._steady_cache = ((version, grid.size_px, id(base)), steady)
+            self._steady_cache = ((version, grid.size_px), steady, base)
         blinking = [(sid, e) for sid, e in entries if e.prepared.blink_hz > 0
                     and (now * e.prepared.blink_hz) % 1.0 < 0.5]
         if not blinking:

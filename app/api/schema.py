@@ -14,6 +14,7 @@ and ``Infinity`` (Python's ``json`` accepts them by default) and duplicate keys.
 from __future__ import annotations
 
 import copy
+import itertools
 import json
 import math
 
@@ -32,6 +33,9 @@ LIMITS = {
     "image_bytes": 4 * 1024 * 1024,  # decoded file bytes of one image (base64 adds a third)
     "image_pixels": 16_000_000,
     "symbol_image_bytes": 512 * 1024,
+    "symbol_image_pixels": 4_000_000,
+    "image_symbols": 16,
+    "heartbeat_clients": 256,
     "body_bytes": 6 * 1024 * 1024,
     "ttl_s": 86400.0,
     "blink_hz": 10.0,
@@ -199,7 +203,9 @@ def _json(schema):
 
 def _errors(*codes):
     why = {"400": "malformed JSON, NaN or infinity, duplicate keys, or a value the schema refuses (says which)",
-           "401": "missing or wrong bearer token", "404": "no such symbol", "409": "not possible now (says why)",
+           "401": "missing or wrong bearer token",
+           "403": "a request for another host name than 127.0.0.1, localhost or [::1] on a loopback service "
+                  "(a DNS-rebinding guard)", "404": "no such symbol", "409": "not possible now (says why)",
            "413": "body or image too large", "415": "not JSON",
            "422": "well-formed but not usable: an image that does not decode, a matrix that is not rigid, "
                   "touches that name a mark twice or do not fit",
@@ -215,7 +221,7 @@ def openapi() -> dict:
               "description": "names the client for heartbeats, rate limits and symbol ownership (default: its address)",
               "schema": {"type": "string", "pattern": ID_PATTERN}}
     ack = {"200": {"description": "applied", **_json(_ref("Ack"))}}
-    w = ("400", "401", "413", "415", "422", "429")
+    w = ("400", "401", "403", "413", "415", "422", "429")
 
     def op(summary, body=None, ok=None, errors=w, params=(client,)):
         o = {"summary": summary, "parameters": list(params), "responses": {**(ok or ack), **_errors(*errors)}}
@@ -223,7 +229,7 @@ def openapi() -> dict:
             o["requestBody"] = {"required": True, **_json(_ref(body))}
         return o
 
-    read_err = ("400", "401", "429")
+    read_err = ("400", "401", "403", "429")
     paths = {
         f"{PREFIX}/status": {"get": op("status: calibration, device, correction area, fps, latency, faults",
                                        ok={"200": {"description": "status", **_json(_ref("Status"))}},
@@ -231,10 +237,10 @@ def openapi() -> dict:
         f"{PREFIX}/symbols": {"get": op("all symbols by id", errors=read_err, ok={"200": {
             "description": "the scene", **_json(_ref("Scene"))}})},
         f"{PREFIX}/symbols/{{symbol_id}}": {
-            "get": op("one symbol", errors=("400", "401", "404", "429"), params=(sid, client),
+            "get": op("one symbol", errors=("400", "401", "403", "404", "429"), params=(sid, client),
                       ok={"200": {"description": "the symbol", **_json(_ref("Symbol"))}}),
             "put": op("put or replace a symbol", "Symbol", params=(sid, client), errors=w + ("409",)),
-            "delete": op("delete a symbol", params=(sid, client), errors=("400", "401", "404", "429")),
+            "delete": op("delete a symbol", params=(sid, client), errors=("400", "401", "403", "404", "429")),
         },
         f"{PREFIX}/scene": {
             "put": op("replace the whole scene atomically", "Scene", errors=w + ("409",)),
@@ -297,6 +303,9 @@ def _no_duplicates(pairs):
     return d
 
 
+MAX_JSON_VALUES = 300_000      # a full scene of 256 polygons of 256 points fits
+
+
 def parse_json(raw: bytes):
     """Strict JSON: UTF-8, no NaN/Infinity, no duplicate keys, every float finite."""
     try:
@@ -310,16 +319,19 @@ def parse_json(raw: bytes):
     except (json.JSONDecodeError, RecursionError) as exc:
         raise RequestError(f"malformed JSON: {getattr(exc, 'msg', exc)}") from None
 
-    def finite(v):           # 1e999 parses as inf without a constant
+    # every float finite (1e999 parses as inf without a constant), and not too many values
+    stack, n = [value], 0
+    while stack:
+        v = stack.pop()
+        n += 1
+        if n > MAX_JSON_VALUES:
+            raise RequestError(f"body has more than {MAX_JSON_VALUES} values", status=413)
         if isinstance(v, float) and not math.isfinite(v):
             raise RequestError("numbers must be finite")
         if isinstance(v, dict):
-            for x in v.values():
-                finite(x)
+            stack.extend(v.values())
         elif isinstance(v, list):
-            for x in v:
-                finite(x)
-    finite(value)
+            stack.extend(v)
     return value
 
 
@@ -334,7 +346,8 @@ def validate(name: str, value) -> None:
     """Raise :class:`RequestError` with the most precise reason when ``value`` does not
     match schema ``name`` (where: the JSON path of the offending value)."""
     v = _VALIDATORS[name]
-    errors = sorted(v.iter_errors(value), key=lambda e: (-len(e.absolute_path), str(e.message)))
+    errors = sorted(itertools.islice(v.iter_errors(value), 50),
+                    key=lambda e: (-len(e.absolute_path), str(e.message)))
     if not errors:
         return
     e = errors[0]

@@ -68,6 +68,7 @@ class GatedOutput:
         self.size = tuple(projector.size)
         self.blank = False
         self._black = None
+        self._lock = threading.Lock()
 
     def _zeros(self):
         w, h = self.size
@@ -76,12 +77,14 @@ class GatedOutput:
         return self._black
 
     def set_blank(self, on: bool) -> None:
-        self.blank = bool(on)
-        if self.blank:
-            self.projector.show(self._zeros())
+        with self._lock:                  # a frame being shown finishes first; then black
+            self.blank = bool(on)
+            if self.blank:
+                self.projector.show(self._zeros())
 
     def show(self, image: np.ndarray) -> None:
-        self.projector.show(self._zeros() if self.blank else image)
+        with self._lock:
+            self.projector.show(self._zeros() if self.blank else image)
 
 
 class SurfaceShiftWatch:
@@ -105,6 +108,8 @@ class SurfaceShiftWatch:
             return None
         W, H = size_mm
         P = coarse_plane.reshape(-1, 3)
+        if self._ref is not None and self._ref.shape[0] != P.shape[0]:
+            self.__init__(self.mm, self.hold_s, self.ref_frames)     # another warp grid: start again
         if self._ref is None:
             self._acc.append(P[:, 2].copy())
             if len(self._acc) >= self.ref_frames:
@@ -147,35 +152,41 @@ class ProjectionTarget:
         self.bump_watch = SurfaceShiftWatch()
         self._bump_fault: str | None = None
         self._bump_frame = -1
+        self._bump_pipeline = None
 
-    # the pipeline's geometry
+    # the pipeline's geometry (read once per call: the GUI may stop Live in between)
     @property
     def grid(self):
-        return self.pipeline.grid if self.pipeline is not None else None
+        p = self.pipeline
+        return p.grid if p is not None else None
 
     @property
     def calibration(self):
-        return self.pipeline.cal if self.pipeline is not None else None
+        p = self.pipeline
+        return p.cal if p is not None else None
 
     @property
     def size_mm(self):
-        return tuple(self.pipeline.area.size_mm) if self.pipeline is not None else None
+        p = self.pipeline
+        return tuple(p.area.size_mm) if p is not None else None
 
     def frames(self) -> int | None:
-        return self.pipeline.frames if self.pipeline is not None else None
+        p = self.pipeline
+        return p.frames if p is not None else None
 
     def set_content(self, content) -> int | None:
         """Hand a content to the pipeline; the number of frames shown so far."""
-        if self.pipeline is None:
+        p = self.pipeline
+        if p is None:
             return None
-        content._on_shown = self._shown
-        self.pipeline.set_content(content)
-        return self.pipeline.frames
+        content._on_shown = lambda version: self._shown(p, version)
+        p.set_content(content)
+        return p.frames
 
-    def _shown(self, version: int) -> None:
+    def _shown(self, pipeline, version: int) -> None:
         # called by the pipeline's worker right before the frame that first shows it
         self.shown_version = version
-        self.shown_since_frame = self.pipeline.frames + 1
+        self.shown_since_frame = pipeline.frames + 1
 
     def set_blank(self, on: bool) -> None:
         if self.gate is not None:
@@ -186,22 +197,29 @@ class ProjectionTarget:
         return bool(self.gate is not None and self.gate.blank)
 
     def stats(self) -> dict:
-        return self.pipeline.stats() if self.pipeline is not None else {}
+        p = self.pipeline
+        return p.stats() if p is not None else {}
 
     def faults(self) -> list[str]:
         out = list(self.extra_faults)
-        if self.pipeline is None:
+        p = self.pipeline
+        if p is None:
             out.append("live projection is not running")
+            self._bump_pipeline = None
         else:
-            s = self.pipeline.stats()
+            s = p.stats()
             if not s.get("connected", True):
                 out.append(f"camera lost: {s.get('last_error') or 'disconnected'}")
-            frames = self.pipeline.frames
+            if p is not self._bump_pipeline:        # a new live run: a new reference
+                self._bump_pipeline = p
+                self.bump_watch = SurfaceShiftWatch()
+                self._bump_fault = None
+            frames = p.frames
             if frames != self._bump_frame:          # once per new frame
                 self._bump_frame = frames
-                w = getattr(self.pipeline, "warper", None)
-                self._bump_fault = self.bump_watch.update(getattr(w, "coarse_plane", None), self.size_mm,
-                                                          time.monotonic())
+                w = getattr(p, "warper", None)
+                self._bump_fault = self.bump_watch.update(getattr(w, "coarse_plane", None),
+                                                          tuple(p.area.size_mm), time.monotonic())
             if self._bump_fault:
                 out.append(self._bump_fault)
         return out
@@ -265,9 +283,6 @@ class ApiService:
         self.clock = clock
         self.tick_s = tick_s
         self.scene = RobotScene(grid=target.grid)
-        cal = target.calibration
-        if cal is not None and getattr(cal, "robot_frame", None):
-            self.scene.T_plane_robot = from_record(cal.robot_frame)
         self.marks: np.ndarray | None = None         # (n, 3) plane frame, while registration runs
         self._buckets: OrderedDict[str, _Bucket] = OrderedDict()
         self._ws: set = set()
@@ -283,6 +298,9 @@ class ApiService:
         self._started = threading.Event()
         self._start_error: BaseException | None = None
         self.host = self.port = None
+        self._loopback = True
+        self._cal_seen = None
+        self._last_render_at = 0.0
 
     # --- the aiohttp application ---------------------------------------------------------------
     def make_app(self) -> web.Application:
@@ -320,28 +338,33 @@ class ApiService:
                                where="X-Client-Id")
         return cid
 
-    def _rate_ok(self, cid: str) -> float:
-        """0 when allowed, else seconds until a request would be."""
+    def _rate_ok(self, key: str, k: float = 1.0) -> float:
+        """0 when allowed, else seconds until a request would be (bucket ``k`` times the size)."""
         now = self.clock()
-        b = self._buckets.get(cid)
+        rate, burst = self.rate * k, self.burst * k
+        b = self._buckets.get(key)
         if b is None:
-            b = self._buckets[cid] = _Bucket(self.burst, now)
+            b = self._buckets[key] = _Bucket(burst, now)
             while len(self._buckets) > MAX_CLIENTS_TRACKED:
                 self._buckets.popitem(last=False)
         else:
-            self._buckets.move_to_end(cid)
-            b.tokens = min(self.burst, b.tokens + (now - b.t) * self.rate)
+            self._buckets.move_to_end(key)
+            b.tokens = min(burst, b.tokens + (now - b.t) * rate)
             b.t = now
         if b.tokens >= 1.0:
             b.tokens -= 1.0
             return 0.0
-        return (1.0 - b.tokens) / self.rate
+        return (1.0 - b.tokens) / rate
 
     @web.middleware
     async def _guard(self, request, handler):
         self.requests += 1
         try:
-            if self.token is not None and not request.path.endswith("/openapi.json"):
+            if self._loopback and not _loopback_host(request.host):
+                self.refused += 1             # DNS rebinding: a web page's request for another name
+                return _err(403, f"request for host {request.host[:80]!r}: this service answers only to "
+                                 "127.0.0.1, localhost or [::1]")
+            if self.token is not None and request.path != f"{PREFIX}/openapi.json":
                 auth = request.headers.get("Authorization", "")
                 given = auth[7:].strip() if auth[:7].lower() == "bearer " else ""
                 if not hmac.compare_digest(given.encode("utf-8", "replace"), self.token.encode()):
@@ -349,7 +372,8 @@ class ApiService:
                     return _err(401, "missing or wrong bearer token", headers={"WWW-Authenticate": "Bearer"})
             raw = request.headers.get("X-Client-Id")
             cid = raw if raw is not None and _ID_RE.fullmatch(raw) else f"addr:{request.remote}"
-            wait = self._rate_ok(cid)
+            # a bucket per client id, and one per address four times as large (rotating ids gains nothing)
+            wait = max(self._rate_ok(f"peer:{request.remote}", 4.0), self._rate_ok(cid))
             if wait > 0:
                 self.refused += 1
                 return _err(429, f"rate limit: {self.rate:g} requests/s (burst {self.burst:g}) per client",
@@ -375,9 +399,11 @@ class ApiService:
             raw = await request.read()
         except web.HTTPRequestEntityTooLarge:
             raise RequestError(f"body larger than {LIMITS['body_bytes']} bytes", status=413) from None
-        value = parse_json(raw)
-        validate(schema, value)
-        return value
+        def check():
+            value = parse_json(raw)
+            validate(schema, value)
+            return value
+        return await asyncio.get_running_loop().run_in_executor(None, check)
 
     def _sid(self, request) -> str:
         sid = request.match_info["symbol_id"]
@@ -385,8 +411,20 @@ class ApiService:
         return sid
 
     # --- applying the scene ------------------------------------------------------------------
+    def _sync_calibration(self) -> None:
+        """Take the robot frame of the calibration the target runs now (the GUI's changes)."""
+        cal = self.target.calibration
+        if cal is not self._cal_seen:
+            self._cal_seen = cal
+            rec = getattr(cal, "robot_frame", None) if cal is not None else None
+            try:
+                self.scene.T_plane_robot = from_record(rec) if rec else None
+            except ValueError:
+                self.scene.T_plane_robot = None
+
     async def _apply(self, force: bool = False) -> int | None:
         """Render the scene (worker thread) and hand it to the target; frames shown so far."""
+        self._sync_calibration()
         async with self._apply_lock:
             grid = self.target.grid
             if grid is None:
@@ -396,15 +434,19 @@ class ApiService:
             version, key = self.scene.version, self.scene.blink_key(now)
             if not force and version == self._applied and key == self._blink_key:
                 return self.target.frames()
+            if force:
+                self.scene.invalidate()
             loop = asyncio.get_running_loop()
             t0 = time.perf_counter()
             img = await loop.run_in_executor(None, self.scene.render, grid, now, self.target.base)
+            self._last_render_at = self.clock()
             self.render_ms.append(1000.0 * (time.perf_counter() - t0))
             while self.scene.draw_errors:
                 await self._emit({"type": "fault", "fault": self.scene.draw_errors.pop(0)})
             del self.render_ms[:-200]
             self._applied, self._blink_key = version, key
-            frame = self.target.set_content(SceneContent(img, version))
+            # on a held surface (camera lost) the pipeline re-warps at once: not on this loop's thread
+            frame = await loop.run_in_executor(None, self.target.set_content, SceneContent(img, version))
             await self._emit({"type": "scene", "version": version, "symbols": len(self.scene)})
             return frame
 
@@ -412,6 +454,7 @@ class ApiService:
         return web.json_response({"ok": True, "version": version, "frame": frame, **extra})
 
     async def _require_live(self):
+        self._sync_calibration()
         if self.target.grid is None:
             raise RequestError("no live projection: calibrate (with a projection area) and start live first",
                                status=409)
@@ -525,17 +568,18 @@ class ApiService:
         await self._require_live()
         n = int(body.get("n", 4))
         xy = mark_positions(self.target.size_mm, n)
-        self.marks = np.array([self.target.surface_point(p) for p in xy])
+        marks = np.array([self.target.surface_point(p) for p in xy])
         specs = {}
         for i, (x, y) in enumerate(xy):
             specs[f"mark:{i}"] = {"kind": "target", "position_mm": [x, y], "size_mm": 20.0, "color": "#ffffff"}
             specs[f"mark:{i}:label"] = {"kind": "text", "text": str(i), "position_mm": [x + 18.0, y + 12.0],
                                         "size_mm": 10.0, "color": "#ffff00"}
-        keep = {sid: s for sid, s in self.scene.specs().items() if not sid.startswith("mark:")}
-        version = self.scene.replace({**keep, **specs}, "marks", self.clock())
+        loop = asyncio.get_running_loop()
+        version = await loop.run_in_executor(None, self.scene.put_many, specs, "marks", self.clock(), "mark:")
+        self.marks = marks
         frame = await self._apply()
         return web.json_response({"ok": True, "version": version, "frame": frame,
-                                  "marks": [[float(v) for v in m] for m in self.marks]})
+                                  "marks": [[float(v) for v in m] for m in marks]})
 
     async def h_register(self, request):
         body = await self._body(request, "Registration")
@@ -560,9 +604,7 @@ class ApiService:
                                "numbers and the tool offset", status=422)
         saved = await self._store_robot_frame(T, res, len(touches))
         self.marks = None
-        keep = {sid: s for sid, s in self.scene.specs().items() if not sid.startswith("mark:")}
-        version = self.scene.replace(keep, "marks", self.clock()) if len(keep) != len(self.scene) else \
-            self.scene.version
+        version = self.scene.remove_prefix("mark:")
         frame = await self._apply()
         return web.json_response({"ok": True, "version": version, "frame": frame, "T_plane_robot": T.tolist(),
                                   "rms_mm": rms, "residuals_mm": res.tolist(), "saved": saved})
@@ -573,9 +615,9 @@ class ApiService:
         ws = web.WebSocketResponse(heartbeat=10.0, max_msg_size=4096)
         if not ws.can_prepare(request).ok:
             raise RequestError("GET /api/v1/events is a WebSocket: send an Upgrade request", status=400)
-        await ws.prepare(request)
-        self._ws.add(ws)
+        self._ws.add(ws)                      # the slot is taken before the (awaited) handshake
         try:
+            await ws.prepare(request)
             await ws.send_str(json.dumps({"type": "hello", "status": self.status()}))
             async for msg in ws:             # clients need not send; reading keeps pings answered
                 if msg.type == WSMsgType.ERROR:
@@ -590,10 +632,13 @@ class ApiService:
         event = {"t": time.time(), **event}
         text = json.dumps(event)
         for ws in list(self._ws):
-            try:
-                await ws.send_str(text)
-            except (ConnectionError, RuntimeError):
+            if not ws.prepared:
+                continue
+            try:                              # a client that does not read is dropped, not waited for
+                await asyncio.wait_for(ws.send_str(text), 0.5)
+            except (ConnectionError, RuntimeError, asyncio.TimeoutError):
                 self._ws.discard(ws)
+                asyncio.get_running_loop().create_task(ws.close())
 
     # --- background: TTL, heartbeats, blink, status changes ------------------------------------
     async def _ticker(self) -> None:
@@ -603,8 +648,10 @@ class ApiService:
             try:
                 now = self.clock()
                 events = self.scene.tick(now)
-                if self.scene.version != self._applied or (self.scene.has_blink()
-                                                           and self.scene.blink_key(now) != self._blink_key):
+                blink_due = (self.scene.has_blink() and self.scene.blink_key(now) != self._blink_key
+                             # blinking never takes more than a third of a core: wait twice the last render
+                             and now - self._last_render_at >= max(0.04, 2e-3 * (self.render_ms or [0])[-1]))
+                if self.scene.version != self._applied or blink_due:
                     await self._apply()
                 for ev in events:                    # after the projector stopped showing them
                     await self._emit(ev)
@@ -643,6 +690,7 @@ class ApiService:
         if self._thread is not None:
             raise RuntimeError("the API service is already running")
         self._started.clear()
+        self._loopback = host in ("127.0.0.1", "::1", "localhost")
         self._thread = threading.Thread(target=self._serve, args=(host, port), name="robot-api", daemon=True)
         self._thread.start()
         if not self._started.wait(timeout_s):
@@ -704,6 +752,15 @@ class ApiService:
 
 
 _ID_RE = re.compile(ID_PATTERN)
+
+
+def _loopback_host(host: str) -> bool:
+    h = (host or "").strip().lower()
+    if h.startswith("["):
+        h = h[1:h.find("]")] if "]" in h else h
+    else:
+        h = h.rsplit(":", 1)[0] if h.count(":") == 1 else h
+    return h in ("127.0.0.1", "localhost", "::1")
 
 
 def validate_id(sid: str) -> None:

@@ -285,3 +285,49 @@ def test_a_bumped_camera_is_a_fault_an_object_is_not(monkeypatch):
     msg = w.update(tilted, (300, 200), 4.6)
     assert msg and "bumped" in msg and w.shift_mm > 5
     assert w.update(flat, (300, 200), 5.0) is None               # back: cleared
+
+
+def test_review_fixes_auth_path_host_guard_marks_ownership_and_value_limit(tmp_path):
+    svc, url, pipe = make_service(token="t0k3n-0123456789abcdef")
+    try:
+        body = json.dumps(arrow()).encode()
+        # a symbol called openapi.json is not public
+        st, _, _ = raw(url, "PUT", "/symbols/openapi.json", body, {"Content-Type": "application/json"})
+        assert st == 401 and len(svc.scene) == 0
+        # DNS rebinding: another host name is refused on a loopback service
+        st, resp, _ = raw(url, "GET", "/status", None, {"Host": "evil.example:8765",
+                                                         "Authorization": "Bearer t0k3n-0123456789abcdef"})
+        assert st == 403 and "host" in resp["error"]
+        # a body with a huge number of values is refused by count, fast
+        big = json.dumps({"kind": "polygon", "points_mm": [[1e6, 0]] * 200000}).encode()
+        st, resp, _ = raw(url, "PUT", "/symbols/p", big, {"Content-Type": "application/json",
+                                                          "Authorization": "Bearer t0k3n-0123456789abcdef"})
+        assert st == 413 and "values" in resp["error"]
+    finally:
+        svc.stop()
+
+
+def test_showing_marks_leaves_other_clients_symbols_theirs(service):
+    svc, url, pipe = service
+    arm = OmnisurfaceClient(url, client_id="arm")
+    arm.heartbeat(0.3)
+    arm.put_symbol("mine", **arrow(ttl_s=5))
+    OmnisurfaceClient(url, client_id="operator").show_marks(4)
+    assert svc.scene.symbols["mine"].owner == "arm"
+    threading.Event().wait(0.8)                   # the arm went silent: its symbol goes, the marks stay
+    assert "mine" not in svc.scene.specs() and "mark:0" in svc.scene.specs()
+
+
+def test_rotating_client_ids_does_not_escape_the_rate_limit():
+    svc, url, pipe = make_service(rate=2.0, burst=2.0)
+    try:
+        codes = []
+        for i in range(12):
+            try:
+                OmnisurfaceClient(url, client_id=f"id{i}").status()
+                codes.append(200)
+            except ApiError as e:
+                codes.append(e.status)
+        assert codes.count(200) <= 8 + 1 and 429 in codes      # the address's bucket: 4 x the burst
+    finally:
+        svc.stop()
