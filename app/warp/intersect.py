@@ -185,32 +185,49 @@ def intersect_rays(surface: DepthMapSurface, o: np.ndarray, d: np.ndarray, n_mar
             if sel is None:
                 return surface.sample_px(Au_i * w + Bu_i, Av_i * w + Bv_i)
             return surface.sample_px(Au_i[sel] * w + Bu_i[sel], Av_i[sel] * w + Bv_i[sel])
-        sub_all = None
+        ray_of = None                      # rows of the subset
     else:
-        sub_all = idx
+        ray_of = idx                       # rays of the full set
+    # Illinois iterations on the rays whose bracket has not converged yet (``act``: rows
+    # of a, b, fa, fb, side); a ray leaves once its bracket is shorter than tol_mm or
+    # its last sample within 0.2 tol_mm of the surface
+    act = None                             # None: all rows
     for _ in range(n_refine):
-        denom = fb - fa
+        if act is None:
+            a_, b_, fa_, fb_, side_ = a, b, fa, fb, side
+            sel = None if ray_of is None else ray_of
+        else:
+            a_, b_, fa_, fb_, side_ = a[act], b[act], fa[act], fb[act], side[act]
+            sel = act if ray_of is None else ray_of[act]
+        denom = fb_ - fa_
         safe = np.abs(denom) > 1e-12
-        c = np.where(safe, (a * fb - b * fa) / np.where(safe, denom, 1.0), 0.5 * (a + b))
-        c = np.clip(c, a, b)
-        fc = surf_z(sub_all, c) - c
+        c = np.where(safe, (a_ * fb_ - b_ * fa_) / np.where(safe, denom, 1.0), 0.5 * (a_ + b_))
+        c = np.clip(c, a_, b_)
+        fc = surf_z(sel, c) - c
         bad = ~np.isfinite(fc)
         if bad.any():
             # a sample that falls off the valid surface inside the bracket: bisect there
-            c[bad] = 0.5 * (a[bad] + b[bad])
-            sel = np.nonzero(bad)[0] if sub_all is None else idx[bad]
-            fc[bad] = surf_z(sel, c[bad]) - c[bad]
+            c[bad] = 0.5 * (a_[bad] + b_[bad])
+            rows = np.nonzero(bad)[0]
+            sel_bad = (rows if act is None else act[rows]) if ray_of is None else \
+                (ray_of[rows] if act is None else ray_of[act[rows]])
+            fc[bad] = surf_z(sel_bad, c[bad]) - c[bad]
             fc = np.where(np.isfinite(fc), fc, -1e-9)
         in_front = fc > 0
         # Illinois: halve the retained end's value when the same end is kept twice
-        a_new = np.where(in_front, c, a)
-        fa_new = np.where(in_front, fc, np.where(side == -1, fa * 0.5, fa))
-        b_new = np.where(in_front, b, c)
-        fb_new = np.where(in_front, np.where(side == 1, fb * 0.5, fb), fc)
-        side = np.where(in_front, 1, -1).astype(np.int8)
-        a, fa, b, fb = a_new, fa_new, b_new, fb_new
-        if np.all((b - a < tol_mm) | (np.abs(fc) < 0.2 * tol_mm)):
+        a_new = np.where(in_front, c, a_)
+        fa_new = np.where(in_front, fc, np.where(side_ == -1, fa_ * 0.5, fa_))
+        b_new = np.where(in_front, b_, c)
+        fb_new = np.where(in_front, np.where(side_ == 1, fb_ * 0.5, fb_), fc)
+        side_new = np.where(in_front, 1, -1).astype(np.int8)
+        if act is None:
+            a, fa, b, fb, side = a_new, fa_new, b_new, fb_new, side_new
+        else:
+            a[act], fa[act], b[act], fb[act], side[act] = a_new, fa_new, b_new, fb_new, side_new
+        going = ~((b_new - a_new < tol_mm) | (np.abs(fc) < 0.2 * tol_mm))
+        if not going.any():
             break
+        act = np.nonzero(going)[0] if act is None else act[going]
     denom = fb - fa
     safe = np.abs(denom) > 1e-12
     z_hit = np.clip(np.where(safe, (a * fb - b * fa) / np.where(safe, denom, 1.0), 0.5 * (a + b)), a, b)
