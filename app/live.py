@@ -20,8 +20,10 @@ Two ways to drive it:
   and shows it; once frame N + 1's map is done, the surface thread takes strips of
   frame N too, so both cores work all the time. The surface thread takes a frame
   set only once the show thread has taken its last result: frames are shown in
-  order, each through its own surface, about two frame times after they were read,
-  and nothing queues between the stages. ``pipelined=False``: one worker does both
+  order, each through its own surface, and nothing queues between the stages. A
+  frame is shown about two frame times after it was read when the camera is faster
+  than the pipeline, and within one when it is slower (the show thread then makes
+  the strips with a helper thread while the surface thread waits for the camera). ``pipelined=False``: one worker does both
   halves of each frame in turn (the strips on two threads).
 
 It exposes per-stage timings (median over the last frames), fps (frames shown per

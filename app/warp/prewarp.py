@@ -201,9 +201,11 @@ class _MapBase:
     its maps are made, while they are still in the cache (``cv2.resize`` of the strip's
     coarse rows, ``cv2.convertMaps`` into the kept maps); a later :meth:`apply` with
     the same map only remaps. The float map of the whole frame is never built on this
-    path (:meth:`full_map` makes it on demand). ``update`` and ``apply`` may run on two
-    threads (one updating, the other applying): ``apply`` uses the warp of the last
-    finished ``update``.
+    path (:meth:`full_map` makes it on demand). The strips go one at a time to the
+    calling thread, ``threads - 1`` helper threads and any thread that calls
+    :meth:`help` meanwhile. ``update`` and ``apply`` may run on two threads (one
+    updating, the other applying): ``apply`` uses the warp of the last finished
+    ``update``, or the one it is given (:meth:`current_warp`).
     """
 
     #: coarse cells per strip of the fused upsample + remap (48 projector rows at step 24)
