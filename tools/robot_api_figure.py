@@ -18,11 +18,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from app.api.client import OmnisurfaceClient  # noqa: E402
-from app.api.service import ApiService, GatedOutput, ProjectionTarget  # noqa: E402
-from app.content import SymbolScene  # noqa: E402
-from app.live import LivePipeline  # noqa: E402
-from app.sim import RigConfig, VirtualRig  # noqa: E402
-from app.surface.area import detect_projection_area  # noqa: E402
+from app.api.service import ApiService, rig_target  # noqa: E402
 
 
 def axes(img, cal, T_color_frame, length, labels, origin_label):
@@ -47,13 +43,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=Path("docs/images/robot-api.jpg"))
     ap.add_argument("--scale", type=float, default=0.5)
     args = ap.parse_args(argv)
-    rig = VirtualRig("wavy", RigConfig(seed=3).scaled(args.scale))
-    cal = rig.truth.calibration()
-    area = detect_projection_area(rig.camera, rig.projector, cal)
-    cal.projection_area = area.to_json()
-    gate = GatedOutput(rig.projector)
-    pipe = LivePipeline(rig.camera, gate, cal, SymbolScene())
-    svc = ApiService(ProjectionTarget(pipe, gate, device={"kind": "virtual"}))
+    rig, area, target = rig_target("wavy", args.scale, seed=3)
+    cal, pipe = target.calibration, target.pipeline
+    svc = ApiService(target)
     url = svc.start("127.0.0.1", 0)
     W, H = area.size_mm
     omni = OmnisurfaceClient(url, client_id="arm-1")

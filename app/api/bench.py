@@ -47,19 +47,11 @@ def _scene(n: int, rng, worst: bool = False) -> dict:
 def run_api_bench(surface: str = "wavy", scale: float = 1.0, updates: int = 40) -> dict:
     from app.api.client import OmnisurfaceClient
     from app.api.scene import RobotScene
-    from app.api.service import ApiService, GatedOutput, ProjectionTarget
-    from app.content import SymbolScene
-    from app.live import LivePipeline
-    from app.sim import RigConfig, VirtualRig
-    from app.surface.area import detect_projection_area
+    from app.api.service import ApiService, rig_target
 
     rng = np.random.default_rng(0)
-    rig = VirtualRig(surface, RigConfig(seed=0).scaled(scale) if scale != 1.0 else RigConfig(seed=0))
-    cal = rig.truth.calibration()
-    area = detect_projection_area(rig.camera, rig.projector, cal)
-    cal.projection_area = area.to_json()
-    gate = GatedOutput(rig.projector)
-    pipeline = LivePipeline(rig.camera, gate, cal, SymbolScene())
+    rig, area, target = rig_target(surface, scale)
+    pipeline = target.pipeline
     grid = pipeline.grid
 
     render = {}
@@ -73,7 +65,7 @@ def run_api_bench(surface: str = "wavy", scale: float = 1.0, updates: int = 40) 
             times.append(1000.0 * (time.perf_counter() - t0))
         render[name] = round(statistics.median(times), 2)
 
-    svc = ApiService(ProjectionTarget(pipeline, gate, device={"kind": "virtual"}), rate_per_s=1e4, burst=1e4)
+    svc = ApiService(target, rate_per_s=1e4, burst=1e4)
     pipeline.start()
     url = svc.start("127.0.0.1", 0)
     c = OmnisurfaceClient(url, client_id="bench")

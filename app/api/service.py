@@ -767,3 +767,24 @@ def validate_id(sid: str) -> None:
     if not _ID_RE.fullmatch(sid):
         raise RequestError(f"symbol id {sid[:80]!r}: 1-{LIMITS['id_chars']} of letters, digits, _ . : -",
                            where="symbol_id")
+
+
+def rig_target(surface: str = "wavy", scale: float = 1.0, seed: int = 0):
+    """A virtual rig with its true calibration and detected projection area, and a
+    :class:`ProjectionTarget` over a live pipeline on it (black content, not started):
+    ``(rig, area, target)``; ``target.pipeline`` is the pipeline. For tests, the
+    benchmark and the docs' pictures."""
+    from app.content import SymbolScene
+    from app.live import LivePipeline
+    from app.sim import RigConfig, VirtualRig
+    from app.surface.area import detect_projection_area
+
+    cfg = RigConfig(seed=seed)
+    rig = VirtualRig(surface, cfg.scaled(scale) if scale != 1.0 else cfg)
+    cal = rig.truth.calibration()
+    area = detect_projection_area(rig.camera, rig.projector, cal)
+    cal.projection_area = area.to_json()
+    gate = GatedOutput(rig.projector)
+    pipeline = LivePipeline(rig.camera, gate, cal, SymbolScene())
+    return rig, area, ProjectionTarget(pipeline, gate, device=rig.camera.identity.to_json())
+

@@ -12,11 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.api.service import ApiService, GatedOutput, ProjectionTarget
-from app.content import SymbolScene
-from app.live import LivePipeline
-from app.sim import RigConfig, VirtualRig
-from app.surface.area import detect_projection_area
+from app.api.service import ApiService, rig_target
 from app.warp.geometry import invert_T, transform
 
 REPO = Path(__file__).resolve().parents[2]
@@ -37,13 +33,9 @@ ROBOT = textwrap.dedent("""
 
 @pytest.fixture(scope="module")
 def live():
-    rig = VirtualRig("wavy", RigConfig(seed=4).scaled(SCALE))
-    cal = rig.truth.calibration()
-    area = detect_projection_area(rig.camera, rig.projector, cal)
-    cal.projection_area = area.to_json()
-    gate = GatedOutput(rig.projector)
-    pipeline = LivePipeline(rig.camera, gate, cal, SymbolScene())
-    svc = ApiService(ProjectionTarget(pipeline, gate, device={"kind": "virtual"}))
+    rig, area, target = rig_target("wavy", SCALE, seed=4)
+    pipeline = target.pipeline
+    svc = ApiService(target)
     pipeline.start()
     url = svc.start("127.0.0.1", 0)
     yield rig, area, pipeline, svc, url

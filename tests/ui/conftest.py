@@ -75,3 +75,49 @@ def plane_calibration_json():
     cal.device = ref.camera.identity.to_json()
     detect_projection_area(ref.camera, ref.projector, cal)
     return cal.to_json()
+
+
+@pytest.fixture
+def make_window(qtbot, settings):
+    """``make_window(surface="plane", scale=SCALE)``: a shown main window on the virtual
+    rig (not connected yet); closing it discards unsaved work without asking."""
+    import types
+
+    from PySide6.QtWidgets import QApplication
+
+    from ui.app import build_window
+
+    def make(surface: str = "plane", scale: float = SCALE):
+        opts = types.SimpleNamespace(rig="sim", surface=surface, projector_screen=None, calib=None, live=False,
+                                     sim_scale=scale)
+        w = build_window(opts, QApplication.instance(), settings)
+        qtbot.addWidget(w)
+        w.ask_unsaved = lambda: "discard"
+        w.show()
+        return w
+    return make
+
+
+@pytest.fixture
+def make_live_window(qtbot, make_window, plane_calibration_json):
+    """``make_live_window(surface="plane")``: a window on that quarter-resolution rig,
+    connected, holding the plane rig's calibration and projection area, on the Live
+    step (Live not started); closed after the test."""
+    from calibration.calfile import calibration_from_json
+    from ui.main_window import mark_steps_from_calibration
+
+    made = []
+
+    def make(surface: str = "plane"):
+        w = make_window(surface)
+        made.append(w)
+        with qtbot.waitSignal(w.controller.connected, timeout=60000):
+            w.devices_page.connect_button.click()
+        cal = calibration_from_json(plane_calibration_json)
+        w.session.set_calibration(cal, path="", dirty=False)
+        mark_steps_from_calibration(w.session, cal, "test")
+        w.session.set_current_step("live")
+        return w
+    yield make
+    for w in made:
+        w.close()

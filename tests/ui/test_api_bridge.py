@@ -3,39 +3,19 @@ refuses changes until Live runs, draws the robot's symbols over the operator's
 content (which the operator can still change), blanks the Live output, reports a
 lost projector screen, and stops with the window."""
 
-import types
 import urllib.error
 import urllib.request
 
 import pytest
-from PySide6.QtWidgets import QApplication
 
 from app.api.client import ApiError, OmnisurfaceClient
 from app.content import GridContent
-from calibration.calfile import calibration_from_json
-from ui.app import build_window
 
-SCALE = 0.25
 
 
 @pytest.fixture
-def win(qtbot, settings, plane_calibration_json):
-    opts = types.SimpleNamespace(rig="sim", surface="plane", projector_screen=None, calib=None, live=False,
-                                 sim_scale=SCALE)
-    w = build_window(opts, QApplication.instance(), settings)
-    qtbot.addWidget(w)
-    w.ask_unsaved = lambda: "discard"
-    w.show()
-    with qtbot.waitSignal(w.controller.connected, timeout=60000):
-        w.devices_page.connect_button.click()
-    from ui.main_window import mark_steps_from_calibration
-
-    cal = calibration_from_json(plane_calibration_json)
-    w.session.set_calibration(cal, path="", dirty=False)
-    mark_steps_from_calibration(w.session, cal, "test")
-    w.session.set_current_step("live")
-    yield w
-    w.close()
+def win(make_live_window):
+    return make_live_window("plane")
 
 
 def latest(page):

@@ -7,39 +7,27 @@ import types
 import cv2
 import numpy as np
 import pytest
-from PySide6.QtWidgets import QApplication
 
 from app.session import StepStatus
 from calibration.boards import BoardSpec
 from calibration.camera import calibrate_camera
 from calibration.detect import Detection, board_object_points
-from ui.app import build_window
 from ui.calibration_pages import AUTO_STILL_FRAMES, camera_advice, project_points
 
 SCALE = 0.25
 SPEC = BoardSpec.parse("chess:9x6:18")
 
 
-def make_window(qtbot, settings, scale):
-    opts = types.SimpleNamespace(rig="sim", surface="plane", projector_screen=None, calib=None, live=False,
-                                 sim_scale=scale)
-    w = build_window(opts, QApplication.instance(), settings)
-    qtbot.addWidget(w)
-    w.ask_unsaved = lambda: "discard"
-    w.show()
-    return w
-
-
 @pytest.fixture
-def win(qtbot, settings):
-    w = make_window(qtbot, settings, SCALE)
+def win(make_window):
+    w = make_window("plane", SCALE)
     yield w
     w.close()
 
 
 @pytest.fixture
-def win_half(qtbot, settings):  # the board's corners need the rig at half resolution
-    w = make_window(qtbot, settings, 0.5)
+def win_half(make_window):  # the board's corners need the rig at half resolution
+    w = make_window("plane", 0.5)
     yield w
     w.close()
 

@@ -5,49 +5,24 @@ view (checked against the rig's ground truth), the viewing model, and Verify wit
 the camera (forced on the rig) against the ground-truth route. Waits are on
 signals or conditions; the file dialog is patched."""
 
-import types
 
 import cv2
 import numpy as np
 import pytest
 from PySide6.QtCore import QPointF, Qt
 from PySide6.QtTest import QTest
-from PySide6.QtWidgets import QApplication
 
 from app.content import GridContent, ImageContent, Symbol, SymbolScene
 from app.warp import Perspective
 from app.warp.geometry import invert_T, transform
-from calibration.calfile import calibration_from_json
-from ui.app import build_window
 from ui.devices_page import DEPTH_RANGE_MM
 from ui.live_page import DOTS_SPACING_MM, DotsGrid
 
-SCALE = 0.25
-
-
-def make_window(qtbot, settings, surface):
-    opts = types.SimpleNamespace(rig="sim", surface=surface, projector_screen=None, calib=None, live=False,
-                                 sim_scale=SCALE)
-    w = build_window(opts, QApplication.instance(), settings)
-    qtbot.addWidget(w)
-    w.ask_unsaved = lambda: "discard"
-    w.show()
-    return w
 
 
 @pytest.fixture(params=["plane"])
-def win(request, qtbot, settings, plane_calibration_json):
-    w = make_window(qtbot, settings, request.param)
-    with qtbot.waitSignal(w.controller.connected, timeout=60000):
-        w.devices_page.connect_button.click()
-    from ui.main_window import mark_steps_from_calibration
-
-    cal = calibration_from_json(plane_calibration_json)
-    w.session.set_calibration(cal, path="", dirty=False)
-    mark_steps_from_calibration(w.session, cal, "test")
-    w.session.set_current_step("live")
-    yield w
-    w.close()
+def win(request, make_live_window):
+    return make_live_window(request.param)
 
 
 def area_of(page):
