@@ -176,7 +176,10 @@ class FramePump(QThread):
 class LagProbe(QObject):
     """Measures GUI-thread stalls: a timer that should fire every ``interval_ms``
     records how late each tick comes. ``worst_ms`` is the longest the GUI thread
-    was busy beyond the interval (a stall), ``lags_ms`` every tick's lateness."""
+    was busy beyond the interval (a stall), ``lags_ms`` every tick's lateness, and
+    ``stalls`` each tick later than 2 ms as ``(t0, t1, lag_ms)`` in
+    ``time.monotonic()``, so that the machine's own pauses can be taken out
+    (:meth:`worst_unexplained_ms`, :mod:`app.host_pauses`)."""
 
     def __init__(self, interval_ms: int = 5, parent=None) -> None:
         super().__init__(parent)
@@ -186,10 +189,13 @@ class LagProbe(QObject):
         self._timer.timeout.connect(self._tick)
         self._clock = QElapsedTimer()
         self._last: float | None = None
+        self._last_mono = 0.0
         self.lags_ms: list[float] = []
+        self.stalls: list[tuple[float, float, float]] = []
 
     def start(self) -> None:
         self.lags_ms = []
+        self.stalls = []
         self._last = None
         self._clock.start()
         self._timer.start()
@@ -199,9 +205,14 @@ class LagProbe(QObject):
 
     def _tick(self) -> None:
         now = self._clock.nsecsElapsed() / 1e6
+        mono = time.monotonic()
         if self._last is not None:
-            self.lags_ms.append(max(0.0, now - self._last - self.interval_ms))
+            lag = max(0.0, now - self._last - self.interval_ms)
+            self.lags_ms.append(lag)
+            if lag > 2.0:
+                self.stalls.append((self._last_mono, mono, lag))
         self._last = now
+        self._last_mono = mono
 
     @property
     def worst_ms(self) -> float:
@@ -209,6 +220,14 @@ class LagProbe(QObject):
 
     def percentile_ms(self, q: float) -> float:
         return float(np.percentile(self.lags_ms, q)) if self.lags_ms else 0.0
+
+    def worst_unexplained_ms(self, pauses, strict: bool = False) -> float:
+        """The worst stall once the machine's pauses (:class:`app.host_pauses.HostPauseWatch`'s
+        ``pauses``, watched over the same time) are taken out of each (``strict``: see
+        :func:`app.host_pauses.unexplained_ms`)."""
+        from app.host_pauses import unexplained_ms
+
+        return max((unexplained_ms(s, pauses, strict) for s in self.stalls), default=0.0)
 
     def summary(self) -> dict[str, Any]:
         return {"ticks": len(self.lags_ms), "worst_ms": round(self.worst_ms, 2),

@@ -4,6 +4,8 @@ the lag probe sees a stall of known length."""
 import threading
 import time
 
+import pytest
+
 from PySide6.QtCore import QThread
 from PySide6.QtWidgets import QApplication
 
@@ -81,8 +83,17 @@ def test_lag_probe_measures_a_known_stall(qtbot):
     probe = LagProbe(interval_ms=5)
     probe.start()
     qtbot.wait(100)
+    t_sleep = time.monotonic()
     time.sleep(0.12)  # the GUI thread is blocked for 120 ms on purpose: what the probe must see
     qtbot.wait(50)
     probe.stop()
     # it sees at least the stall (a loaded host can only make it longer)
     assert 115 <= probe.worst_ms < 1000
+    # ... and when: the stall's interval in time.monotonic() spans the sleep
+    t0, t1, lag = max(probe.stalls, key=lambda s: s[2])
+    assert lag == probe.worst_ms and t0 <= t_sleep and t1 >= t_sleep + 0.12
+    assert (t1 - t0) * 1000 == pytest.approx(lag + probe.interval_ms, abs=3.0)
+    # with no pause of the machine it is all unexplained; a pause covering it explains it
+    assert probe.worst_unexplained_ms([[]]) == pytest.approx(max(s[2] for s in probe.stalls))
+    others = max((s[2] for s in probe.stalls if s != (t0, t1, lag)), default=0.0)
+    assert probe.worst_unexplained_ms([[(t0, t1)]], strict=True) == others
