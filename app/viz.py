@@ -35,6 +35,23 @@ def depth_false_colour(depth_mm: np.ndarray, lo_mm: float | None = None, hi_mm: 
     return np.hstack([img, strip])
 
 
+def depth_rgb(depth_mm: np.ndarray, lo_mm: float, hi_mm: float, lut: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 picture of a depth map through a colour table: ``lut`` is
+    (n, 3) uint8 (n <= 256), entry ``i`` covering depths from ``lo + i (hi - lo) / n``
+    on (nearer than ``lo``: entry 0; from ``hi`` on: entry n-1, as pyqtgraph maps
+    levels onto a table); no depth (<= 0 or NaN) is black."""
+    d = np.asarray(depth_mm, np.float32)
+    lut = np.asarray(lut, np.uint8)
+    n = len(lut)
+    if not 1 <= n <= 256 or lut.ndim != 2 or lut.shape[1] != 3 or not hi_mm > lo_mm:
+        raise ValueError(f"depth_rgb needs a (n <= 256, 3) table and hi > lo, got {lut.shape}, {lo_mm}..{hi_mm}")
+    x = (d - np.float32(lo_mm)) * np.float32(n / (hi_mm - lo_mm))
+    idx = np.clip(np.nan_to_num(x, nan=0.0), 0, n - 1).astype(np.uint8)   # truncation = floor on [0, n-1]
+    out = lut[idx]
+    out[~(d > 0)] = 0
+    return out
+
+
 def grid_pattern(size: tuple[int, int], step_px: int = 60, thickness: int = 3) -> np.ndarray:
     """A white grid on black with a circle in the middle: distortion shows at a glance."""
     w, h = size

@@ -20,11 +20,13 @@ or on the rig when asked, with the camera (:func:`app.verify_camera.verify_with_
 
 Threads: the pipeline runs on its own threads. Its ``show`` lands in
 :class:`LiveOutput`, which hands the frame to the virtual rig's projector at once
-(thread-safe) and keeps it, with the warp map that made it, for the GUI thread,
-whose timer puts it on the projector window and updates the three image items (one
-per view, fixed levels, big frames shrunk into reused buffers first); no widget is
-touched from the pipeline's threads. The camera frame is the pipeline's own
-``last_frameset`` (no second reader on the camera).
+(thread-safe) and keeps a copy, with the warp map that made it. The GUI thread's
+timer puts the newest frame on the projector window. The three views are made
+ready on a thread of their own (:class:`ui.live_views.ViewFeeder`: shrunk, RGB,
+the depth in false colour, at most :data:`VIEWS_MAX_FPS` a second), so the GUI
+thread only hands finished images to its three image items (one per view, shown
+as they are). No widget is touched from any other thread. The camera frame is
+the pipeline's own ``last_frameset`` (no second reader on the camera).
 """
 
 from __future__ import annotations
@@ -32,7 +34,6 @@ from __future__ import annotations
 import functools
 import threading
 
-import cv2
 import numpy as np
 import pyqtgraph as pg
 from PySide6.QtCore import QPointF, QRectF, Qt, QTimer, Signal
@@ -54,6 +55,8 @@ COLOURS = {"white": (255, 255, 255), "red": (0, 0, 255), "green": (0, 255, 0), "
 PROJECTOR_VIEW_MAX_W = 960
 CAMERA_VIEW_MAX_W = 640
 DEPTH_VIEW_MAX_W = 424
+#: the views are updated at most this often (the projector window gets every frame)
+VIEWS_MAX_FPS = 30.0
 DOTS_SPACING_MM = 50.0
 
 
@@ -76,6 +79,11 @@ class DotsGrid(SymbolScene):
 class LiveOutput:
     """The pipeline's :class:`~app.devices.base.ProjectorOutput` (called from its worker thread).
 
+    The pipeline renders every frame into the same buffer, so ``show`` copies the
+    frame into one of a few buffers of its own: the frame handed out by
+    :meth:`take_tagged` (and by :meth:`peek`) stays as it was until the next take
+    (peek), however many frames come meanwhile (no torn frame on the projector).
+
     ``tag`` (optional, called on the caller's thread with each frame) returns what
     belongs with the frame (the warp map that made it); :meth:`take_tagged` gives both."""
 
@@ -86,12 +94,28 @@ class LiveOutput:
         self._lock = threading.Lock()
         self._latest: np.ndarray | None = None
         self._latest_tag = None
+        self._given: np.ndarray | None = None    # the frame take_tagged handed out last
+        self._peeked: np.ndarray | None = None   # the frame peek handed out last
+        self._pool: list[np.ndarray] = []
         self._seq = 0
         self._taken = 0
+        #: set on every new frame (a reader may wait on it and clear it)
+        self.fresh = threading.Event()
         #: True: every frame goes out black (the robot API's blank; the operator's Blank stops Live)
         self.blank = False
         self._black = None
         self._show_lock = threading.Lock()
+
+    def _buffer(self, img: np.ndarray) -> np.ndarray:
+        """A buffer of ``img``'s shape that nobody holds (under ``_lock``)."""
+        busy = (self._latest, self._given, self._peeked)
+        self._pool = [b for b in self._pool if b.shape == img.shape or any(b is x for x in busy)]
+        for b in self._pool:
+            if b.shape == img.shape and not any(b is x for x in busy):
+                return b
+        b = np.empty_like(img)
+        self._pool.append(b)
+        return b
 
     def show(self, image: np.ndarray) -> None:
         img = np.asarray(image)
@@ -102,7 +126,12 @@ class LiveOutput:
             if self.blank:
                 if self._black is None or self._black.shape != img.shape:
                     self._black = np.zeros_like(img)
-                img = self._black
+                img = self._black     # never written again: no copy needed
+            else:
+                with self._lock:
+                    buf = self._buffer(img)
+                np.copyto(buf, img)
+                img = buf
             if self.sink is not None:
                 self.sink(img)
             tag = self.tag() if self.tag is not None else None
@@ -110,6 +139,7 @@ class LiveOutput:
                 self._latest = img
                 self._latest_tag = tag
                 self._seq += 1
+            self.fresh.set()
 
     def set_blank(self, on: bool) -> None:
         """Blank (or not) from now on; blanking shows black at once (a frozen output too)."""
@@ -120,46 +150,25 @@ class LiveOutput:
             self.show(np.zeros((h, w, 3), np.uint8))
 
     def take_tagged(self):
-        """(frame, tag) if a frame arrived since the last take, else (None, None)."""
+        """(frame, tag) if a frame arrived since the last take, else (None, None). The
+        frame is not written again until the next take."""
         with self._lock:
             if self._seq == self._taken:
                 return None, None
             self._taken = self._seq
+            self._given = self._latest
             return self._latest, self._latest_tag
 
     def take(self) -> np.ndarray | None:
         return self.take_tagged()[0]
 
-
-class _Shrinker:
-    """A frame shrunk to at most ``max_w`` wide (integer factor) into a reused buffer,
-    BGR turned RGB; small frames are only converted (the buffer is reused too)."""
-
-    def __init__(self, max_w: int, interpolation: int, rgb: bool) -> None:
-        self.max_w, self.interpolation, self.rgb = max_w, interpolation, rgb
-        self._small = None
-        self._out = None
-
-    def __call__(self, img: np.ndarray) -> np.ndarray:
-        h, w = img.shape[:2]
-        f = -(-w // self.max_w)
-        if f > 1:
-            shape = (h // f, w // f) + img.shape[2:]
-            if self._small is None or self._small.shape != shape or self._small.dtype != img.dtype:
-                self._small = np.empty(shape, img.dtype)
-            cv2.resize(img, (w // f, h // f), dst=self._small, interpolation=self.interpolation)
-            img = self._small
-        if not self.rgb or img.ndim != 3:
-            if f > 1:
-                return img
-            if self._out is None or self._out.shape != img.shape or self._out.dtype != img.dtype:
-                self._out = np.empty_like(img)
-            np.copyto(self._out, img)
-            return self._out
-        if self._out is None or self._out.shape != img.shape:
-            self._out = np.empty(img.shape, np.uint8)
-        cv2.cvtColor(img, cv2.COLOR_BGR2RGB, dst=self._out)
-        return self._out
+    def peek(self):
+        """(seq, frame, tag) of the newest frame, taken or not ((0, None, None) before
+        the first): for a second reader (the Live page's views) beside :meth:`take_tagged`.
+        The frame is not written again until the next peek."""
+        with self._lock:
+            self._peeked = self._latest
+            return self._seq, self._latest, self._latest_tag
 
 
 class LivePage(QWidget):
@@ -265,20 +274,21 @@ class LivePage(QWidget):
                                               enableMenu=False)
         self.depth_item = pg.ImageItem()
         self.depth_vb.addItem(self.depth_item)
-        self.depth_bar = pg.ColorBarItem(values=DEPTH_RANGE_MM, colorMap=pg.colormap.get("turbo"),
-                                         interactive=False, label="refined depth (mm)")
-        self.depth_bar.setImageItem(self.depth_item, insert_in=None)
+        cmap = pg.colormap.get("turbo")
+        # a legend only: the depth view's colours are painted off the GUI thread with the same map
+        self.depth_bar = pg.ColorBarItem(values=DEPTH_RANGE_MM, colorMap=cmap, interactive=False,
+                                         label="refined depth (mm)")
         self.views.addItem(self.depth_bar, row=1, col=1)
-        self._shrink_frame = _Shrinker(PROJECTOR_VIEW_MAX_W, cv2.INTER_AREA, rgb=True)
-        self._shrink_camera = _Shrinker(CAMERA_VIEW_MAX_W, cv2.INTER_AREA, rgb=True)
-        self._shrink_depth = _Shrinker(DEPTH_VIEW_MAX_W, cv2.INTER_NEAREST, rgb=False)
+        #: the depth view's colour table: the bar's map in 256 steps over DEPTH_RANGE_MM
+        self.depth_lut = cmap.getLookupTable(0.0, 1.0, 256, alpha=False, mode="byte")
+        self.feeder = None            # ui.live_views.ViewFeeder while frames come
         self._frame_size = None
         self._camera_size = None
         self._depth_size = None
-        self._shown_fs = None
-        self._shown_surface = None
         self._click_map = None        # (coarse, us, vs, grid) of the frame on view
+        #: projector frames handed to the projector window; updates of the views
         self.frames_shown = 0
+        self.views_shown = 0
 
         run = QHBoxLayout()
         for w in (self.start_button, self.stop_button, self.blank_button, QLabel("Method"), self.method, self.freeze,
@@ -420,8 +430,8 @@ class LivePage(QWidget):
         warper, grid = self.pipeline.warper, self.pipeline.grid
         # the map that made each frame travels with it (read on the worker thread, right after the remap)
         self.output.tag = lambda: (warper.coarse, warper.us, warper.vs, grid)
-        self._shown_fs = self._shown_surface = None
         self.pipeline.start()
+        self._start_feeder(self.pipeline)
         if self.content_router is not None:
             self.content_router(self.content)          # the robot API draws its symbols over it
         self.timer.start()
@@ -435,6 +445,7 @@ class LivePage(QWidget):
         self.timer.stop()
         self.pipeline.stop()
         self.pipeline = None
+        self._stop_feeder()
         self.controller.resume_preview()
         self.session.set_step("live", StepStatus("todo", "stopped"))
         self._update()
@@ -447,55 +458,66 @@ class LivePage(QWidget):
         if self.pipeline is not None:
             self.pipeline.freeze_surface = bool(on)
 
+    def _start_feeder(self, pipeline) -> None:
+        from ui.live_views import ViewFeeder
+
+        self._stop_feeder()
+        self.feeder = ViewFeeder(self.output, pipeline, (PROJECTOR_VIEW_MAX_W, CAMERA_VIEW_MAX_W, DEPTH_VIEW_MAX_W),
+                                 DEPTH_RANGE_MM, self.depth_lut, max_fps=VIEWS_MAX_FPS)
+        self.feeder.start()
+
+    def _stop_feeder(self) -> None:
+        if self.feeder is not None:
+            self.feeder.stop()
+            self.feeder.prepare()   # the last frames stay on view
+            self._show_views()
+            self.feeder = None
+
     def _pull(self) -> None:
-        """The GUI timer: the newest projector frame to the window and its view; the
-        newest camera frame and refined depth to theirs (each only when it changed)."""
-        img, tag = self.output.take_tagged() if self.output is not None else (None, None)
+        """The GUI timer: the newest projector frame to the projector window; the views
+        (prepared by the feeder's thread) to their image items, when they changed."""
+        img = self.output.take() if self.output is not None else None
         if img is not None:
             win = self.controller.window
             if win.is_open():
                 win.show(fit_1to1(img, win.size))
-            self._click_map = tag
-            self.frame_item.setImage(self._shrink_frame(img), autoLevels=False, levels=(0, 255))
-            size = img.shape[1::-1]
-            if size != self._frame_size:  # item coordinates = projector pixel edges, whatever the shrink
-                self.frame_item.setRect(QRectF(0, 0, size[0], size[1]))
-                self.vb.autoRange(padding=0)
-                self._frame_size = size
             self.frames_shown += 1
+        self._show_views()
         p = self.pipeline
-        if p is None:
-            return
-        self._show_camera_and_depth(p)
-        if img is not None and self.frames_shown % 5 == 1:
+        if p is not None and img is not None and self.frames_shown % 5 == 1:
             s = p.stats()
             fps = f"{s['fps']:.1f}" if s["fps"] else "-"
             lat = f"{s['latency_ms']:.0f}" if s["latency_ms"] is not None else "-"
             st = ", ".join(f"{k[:-3]} {v:.1f}" for k, v in s["stages_ms"].items() if v is not None)
+            err = s["last_error"] or (self.feeder.last_error if self.feeder is not None else "")
             self.stats.setText(f"{fps} fps, latency {lat} ms, {s['frames']} frames ({s['dropped']} dropped); "
-                               f"stages (ms): {st}" + (f"; {s['last_error']}" if s["last_error"] else ""))
+                               f"stages (ms): {st}" + (f"; {err}" if err else ""))
 
-    def _show_camera_and_depth(self, p) -> None:
-        fs = p.last_frameset
-        if fs is not None and fs is not self._shown_fs:
-            self._shown_fs = fs
-            self.camera_item.setImage(self._shrink_camera(fs.color), autoLevels=False, levels=(0, 255))
-            size = fs.color.shape[1::-1]
-            if size != self._camera_size:
-                self.camera_item.setRect(QRectF(0, 0, size[0], size[1]))
+    def _show_views(self) -> None:
+        v = self.feeder.take() if self.feeder is not None else None
+        if v is None:
+            return
+        # uint8 RGB as it is: no levels, no lookup table (pyqtgraph's fastest path)
+        if v.frame is not None:
+            self._click_map = v.tag
+            self.frame_item.setImage(v.frame, autoLevels=False, levels=None)
+            if v.frame_size != self._frame_size:  # item coordinates = projector pixel edges, whatever the shrink
+                self.frame_item.setRect(QRectF(0, 0, *v.frame_size))
+                self.vb.autoRange(padding=0)
+                self._frame_size = v.frame_size
+        if v.camera is not None:
+            self.camera_item.setImage(v.camera, autoLevels=False, levels=None)
+            if v.camera_size != self._camera_size:
+                self.camera_item.setRect(QRectF(0, 0, *v.camera_size))
                 self.camera_vb.autoRange(padding=0)
-                self._camera_size = size
-        surf = p.surface_mm
-        if surf is not None and surf is not self._shown_surface:
-            self._shown_surface = surf
-            d = self._shrink_depth(surf)
-            d[d <= 0] = np.nan  # no depth shows black
-            self.depth_item.setImage(d, autoLevels=False, levels=DEPTH_RANGE_MM)
-            size = surf.shape[1::-1]
-            if size != self._depth_size:
-                self.depth_item.setRect(QRectF(0, 0, size[0], size[1]))
+                self._camera_size = v.camera_size
+        if v.depth is not None:
+            self.depth_item.setImage(v.depth, autoLevels=False, levels=None)
+            if v.depth_size != self._depth_size:
+                self.depth_item.setRect(QRectF(0, 0, *v.depth_size))
                 self.depth_vb.autoRange(padding=0)
-                self._depth_size = size
+                self._depth_size = v.depth_size
+        self.views_shown += 1
 
     # --- content ---------------------------------------------------------------------------
     def set_content(self, content) -> None:
@@ -679,9 +701,11 @@ class LivePage(QWidget):
                 self.timer.stop()
                 self.pipeline.stop()
                 self.pipeline = None
+                self._stop_feeder()
             ctl = self.controller
             tee = ctl.output
             self.output = LiveOutput(tee.size, tee.sink)
+            self._start_feeder(None)   # the dots frames on view
             paused, ctl.pump = ctl.pump, None  # stopped on the worker (a read in flight can take a while)
             job = functools.partial(verify_with_camera, method=method, points=20, seed=0, view=view,
                                     settle_frames=_settle(ctl))
@@ -729,6 +753,7 @@ class LivePage(QWidget):
         if self._verify_route == "camera":
             self.timer.stop()
             self._pull()  # the last frame it showed
+            self._stop_feeder()
             self.controller.resume_preview()
             if self._verify_resume_live:
                 self._verify_resume_live = False

@@ -95,8 +95,9 @@ class RigProcessSource:
         if img.dtype != np.uint8 or img.shape[:2] != (h, w):
             raise ValueError(f"projector image must be uint8 of shape ({h}, {w}) or ({h}, {w}, 3), "
                              f"got {img.dtype} {img.shape}")
+        img = np.array(img, copy=True, order="C")  # the caller may reuse its buffer once this returns
         with self._lock:
-            self._pending = np.ascontiguousarray(img)
+            self._pending = img
 
     def _call(self, cmd: str, arg=None, timeout_s: float = 60.0):
         with self._call_lock:  # one request and its answer at a time on the pipe

@@ -72,18 +72,26 @@ def test_live_views_projector_depth_and_camera(qtbot, win):
     start(qtbot, page, frames=4)
     p = page.pipeline
     p.stop()  # the threads end; the last frame, frame set and surface stay
+    page.feeder.prepare()  # the views' thread has seen the last of them (it may be behind by one)
     page._pull()
     out = page.output._latest
     assert np.array_equal(page.frame_item.image, out[..., ::-1])  # shown as RGB, not shrunk at this size
     fs = p.last_frameset
     assert np.array_equal(page.camera_item.image, fs.color[..., ::-1])
+    # the refined depth in false colour over the fixed range: what the colour bar's own map
+    # gives each depth (to within one of its 256 steps), and no depth black
     d = page.depth_item.image
     surf = p.surface_mm
     valid = surf > 0
-    assert d.shape == surf.shape and np.array_equal(d[valid], surf[valid]) and np.isnan(d[~valid]).all()
-    # fixed levels and a colour bar over the same fixed range
-    assert tuple(page.depth_item.levels) == DEPTH_RANGE_MM and tuple(page.depth_bar.values) == DEPTH_RANGE_MM
-    assert tuple(page.frame_item.levels) == (0, 255) and tuple(page.camera_item.levels) == (0, 255)
+    lo, hi = DEPTH_RANGE_MM
+    want = page.depth_bar.colorMap().map(np.clip((surf[valid] - lo) / (hi - lo), 0, 1), mode="byte")[:, :3]
+    assert d.shape == surf.shape + (3,) and d.dtype == np.uint8
+    # (the map changes by at most 8 per channel from one step to the next)
+    assert np.abs(d[valid].astype(int) - want.astype(int)).max() <= 9 and not d[~valid].any()
+    assert 0.02 < valid.mean() and len(np.unique(d[valid].reshape(-1, 3), axis=0)) > 5  # colours, not one
+    # fixed colours: uint8 RGB shown as it is (no levels, no lookup table), a bar over the range
+    assert tuple(page.depth_bar.values) == DEPTH_RANGE_MM
+    assert all(it.levels is None and it.lut is None for it in (page.frame_item, page.depth_item, page.camera_item))
     assert (page.frame_item, page.depth_item, page.camera_item) == items  # one image item per view, reused
     # the refined depth is the rig's true depth (mm) over the refined crop
     rig = win.controller.device.rig
