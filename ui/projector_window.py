@@ -19,6 +19,9 @@ Keys: Esc blanks and leaves fullscreen; B blanks.
 
 from __future__ import annotations
 
+import sys
+
+import cv2
 import numpy as np
 from PySide6.QtCore import QObject, QPoint, Qt, Signal
 from PySide6.QtGui import QGuiApplication, QImage, QKeyEvent, QPainter, QScreen
@@ -39,15 +42,20 @@ def screen_key(screen: QScreen) -> str:
     return screen.name() or f"unnamed {g.width()}x{g.height()}+{g.x()}+{g.y()}"
 
 
-def frame_to_qimage(image: np.ndarray) -> QImage:
-    """A QImage that shares nothing with ``image`` ((H, W) grey or (H, W, 3) BGR uint8)."""
-    img = np.ascontiguousarray(image)
+def frame_to_qimage(image: np.ndarray) -> tuple[QImage, np.ndarray]:
+    """``(qimage, pixels)``: a QImage over ``pixels``, its own copy of ``image``
+    ((H, W) grey or (H, W, 3) BGR uint8) as 32-bit pixels in the raster backing
+    store's own format (``Format_RGB32``), so that painting it is a plain copy with
+    no conversion. Keep ``pixels`` alive as long as the QImage."""
+    img = np.asarray(image)
     h, w = img.shape[:2]
+    little = sys.byteorder == "little"   # RGB32 is 0xffRRGGBB: bytes B, G, R, ff on little-endian machines
     if img.ndim == 2:
-        q = QImage(img.data, w, h, img.strides[0], QImage.Format.Format_Grayscale8)
+        pixels = cv2.cvtColor(img, cv2.COLOR_GRAY2BGRA if little else cv2.COLOR_GRAY2RGBA)
     else:
-        q = QImage(img.data, w, h, img.strides[0], QImage.Format.Format_BGR888)
-    return q.copy()  # own the pixels: the array may change after show()
+        pixels = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_BGR2BGRA if little else cv2.COLOR_BGR2RGBA)
+    fmt = QImage.Format.Format_RGB32 if little else QImage.Format.Format_RGBX8888
+    return QImage(pixels.data, w, h, pixels.strides[0], fmt), pixels
 
 
 class _Canvas(QWidget):
@@ -61,16 +69,29 @@ class _Canvas(QWidget):
         self.setCursor(Qt.CursorShape.BlankCursor)
         self.setFocusPolicy(Qt.FocusPolicy.StrongFocus)
         self.image: QImage | None = None
+        self.pixels: np.ndarray | None = None   # the memory ``image`` shows (BGRA)
+
+    def set_frame(self, frame: np.ndarray | None) -> None:
+        if frame is None:
+            self.image = self.pixels = None
+        else:
+            self.image, self.pixels = frame_to_qimage(frame)
+        self.update()
 
     def paintEvent(self, event) -> None:
         p = QPainter(self)
         p.setRenderHint(QPainter.RenderHint.SmoothPixmapTransform, False)
-        p.fillRect(self.rect(), Qt.GlobalColor.black)
-        if self.image is not None:
+        img = self.image
+        dpr = self.devicePixelRatioF()
+        covered = img is not None and img.width() >= round(self.width() * dpr) and \
+            img.height() >= round(self.height() * dpr)
+        if not covered:
+            p.fillRect(self.rect(), Qt.GlobalColor.black)
+        if img is not None:
             # device pixels -> logical units: drawn at the window's own dpr, one image
             # pixel covers exactly one device pixel
-            self.image.setDevicePixelRatio(self.devicePixelRatioF())
-            p.drawImage(QPoint(0, 0), self.image)
+            img.setDevicePixelRatio(dpr)
+            p.drawImage(QPoint(0, 0), img)
         p.end()
 
     def keyPressEvent(self, event: QKeyEvent) -> None:
@@ -108,7 +129,7 @@ class ProjectorWindow(QObject):
         self.screen_name = ""
         self._screen_key = ""
         self.lost = False
-        self._frame: np.ndarray | None = None
+        self._grey = False
         self._disposed = False
         app = QGuiApplication.instance()
         app.screenRemoved.connect(self._on_screen_removed)
@@ -137,11 +158,10 @@ class ProjectorWindow(QObject):
                 img.ndim == 3 and img.shape[2] != 3):
             raise ValueError(f"projector frame must be uint8 of shape ({h}, {w}) or ({h}, {w}, 3), "
                              f"got {img.dtype} {img.shape}")
-        self._frame = img.copy()
-        self.widget.image = frame_to_qimage(img)
-        self.widget.update()
+        self._grey = img.ndim == 2
+        self.widget.set_frame(img)   # its own copy: the caller may reuse ``image`` at once
         if self.mirror is not None:
-            self.mirror.show(self._frame)
+            self.mirror.show(self.frame)
         self.shown.emit()
 
     def blank(self) -> None:
@@ -149,14 +169,18 @@ class ProjectorWindow(QObject):
         if w and h:
             self.show(np.zeros((h, w), np.uint8))
         else:
-            self._frame = None
-            self.widget.image = None
-            self.widget.update()
+            self.widget.set_frame(None)
 
     @property
     def frame(self) -> np.ndarray | None:
-        """The frame last sent (what should be on screen)."""
-        return self._frame
+        """A copy of the frame last sent (what should be on screen), as sent: (H, W)
+        grey or (H, W, 3) BGR."""
+        px = self.widget.pixels
+        if px is None:
+            return None
+        if sys.byteorder != "little":
+            return px[..., 0].copy() if self._grey else np.ascontiguousarray(px[..., 2::-1])
+        return px[..., 0].copy() if self._grey else np.ascontiguousarray(px[..., :3])
 
     # --- placement --------------------------------------------------------------------
     def screen(self) -> QScreen | None:
@@ -190,8 +214,6 @@ class ProjectorWindow(QObject):
         if scr is None:
             return False
         self.open_on(scr)
-        if self._frame is not None and self._frame.shape[1::-1] == tuple(self.size):
-            self.widget.image = frame_to_qimage(self._frame)
         return True
 
     def leave_fullscreen(self) -> None:

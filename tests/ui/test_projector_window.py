@@ -133,6 +133,14 @@ def test_fullscreen_black_and_the_seam(qtbot, window):
     grey = (np.arange(w * h) % 251).astype(np.uint8).reshape(h, w)
     window.show(grey)
     assert np.array_equal(window.grab_frame(), np.repeat(grey[..., None], 3, axis=2))
+    # the window keeps its own copy: the sender may reuse its buffer at once
+    sent = grey.copy()
+    grey[:] = 7
+    assert np.array_equal(window.grab_frame(), np.repeat(sent[..., None], 3, axis=2))
+    assert np.array_equal(window.frame, sent)
+    colour = np.dstack([grey * 0 + 10, sent, 255 - sent])
+    window.show(colour)
+    assert np.array_equal(window.grab_frame(), colour) and np.array_equal(window.frame, colour)
 
 
 def test_keys_escape_blanks_and_leaves_fullscreen_b_blanks(qtbot, window):
