@@ -105,6 +105,8 @@ class DeviceController(QObject):
         self.window.screen_back.connect(self.projector_back)
         self.output = ProjectorTee(self.window)
         self._worker: Worker | None = None
+        #: made on the pump's thread from each frame set (the Devices preview's images)
+        self.preview_prepare = None
 
     # --- camera -----------------------------------------------------------------------
     def connect_device(self, choice: DeviceChoice | None = None) -> Worker:
@@ -124,10 +126,7 @@ class DeviceController(QObject):
             return
         self.device = dev
         self.output = ProjectorTee(self.window, dev.rig, dev.projector_sink)
-        in_process_rig = dev.rig is not None and dev.projector_sink is None
-        self.pump = FramePump(dev.source, before_read=self.output.apply_pending if in_process_rig else None)
-        self.pump.failed.connect(self._pump_failed)
-        self.pump.start()
+        self._start_pump()
         what = dev.choice.describe()
         self.session.set_step("devices", StepStatus("ok", f"{what} connected"))
         self.connected.emit(what)
@@ -158,11 +157,15 @@ class DeviceController(QObject):
 
     def resume_preview(self) -> None:
         if self.pump is None and self.device is not None:
-            dev = self.device
-            in_process_rig = dev.rig is not None and dev.projector_sink is None
-            self.pump = FramePump(dev.source, before_read=self.output.apply_pending if in_process_rig else None)
-            self.pump.failed.connect(self._pump_failed)
-            self.pump.start()
+            self._start_pump()
+
+    def _start_pump(self) -> None:
+        dev = self.device
+        in_process_rig = dev.rig is not None and dev.projector_sink is None
+        self.pump = FramePump(dev.source, before_read=self.output.apply_pending if in_process_rig else None,
+                              prepare=self.preview_prepare)
+        self.pump.failed.connect(self._pump_failed)
+        self.pump.start()
 
     def wait_idle(self, timeout_s: float = 30.0) -> bool:
         """Wait for a pending connect worker (tests and shutdown)."""

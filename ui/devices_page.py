@@ -9,7 +9,7 @@ setters, and follows the model when something else changes it.
 from __future__ import annotations
 
 
-import numpy as np
+import cv2
 import pyqtgraph as pg
 from PySide6.QtCore import Qt, QTimer, Signal
 from PySide6.QtGui import QGuiApplication
@@ -19,6 +19,7 @@ from PySide6.QtWidgets import (QComboBox, QFileDialog, QFormLayout, QGroupBox, Q
 from app.session import SIM_SURFACES, DeviceChoice, Event, Session
 from ui.controller import DeviceController
 from ui.devices import list_realsense
+from ui.live_views import CAMERA_VIEW_MAX_W, DEPTH_VIEW_MAX_W, depth_view, shrink
 
 KIND_LABELS = {"sim": "Virtual rig", "realsense": "RealSense camera", "bag": "Recording file"}
 #: the depth preview's fixed colour range (mm): the D435's useful range over a workspace
@@ -44,7 +45,9 @@ def default_projector_screen(app_screen=None) -> str:
 
 
 class LivePreview(pg.GraphicsLayoutWidget):
-    """Colour and depth side by side: one ImageItem per view, fixed levels, a colour bar."""
+    """Colour and depth side by side: one ImageItem per view, fixed colours (the depth
+    in false colour over :data:`DEPTH_RANGE_MM`, the bar's map), a colour bar. The
+    finished images are made by :meth:`prepare`, on the camera pump's thread."""
 
     def __init__(self, parent=None) -> None:
         from PySide6.QtWidgets import QApplication
@@ -58,10 +61,10 @@ class LivePreview(pg.GraphicsLayoutWidget):
         self.depth_item = pg.ImageItem()
         self.color_view.addItem(self.color_item)
         self.depth_view.addItem(self.depth_item)
-        self.depth_bar = pg.ColorBarItem(values=DEPTH_RANGE_MM, colorMap=pg.colormap.get("turbo"),
-                                         interactive=False, label="depth (mm)")
-        self.depth_bar.setImageItem(self.depth_item, insert_in=None)
+        cmap = pg.colormap.get("turbo")
+        self.depth_bar = pg.ColorBarItem(values=DEPTH_RANGE_MM, colorMap=cmap, interactive=False, label="depth (mm)")
         self.addItem(self.depth_bar, row=1, col=1)
+        self.depth_lut = cmap.getLookupTable(0.0, 1.0, 256, alpha=False, mode="byte")
         self.frames_shown = 0
         self._sized = False
         # pyqtgraph's context menus are parentless top-level widgets held by its Python
@@ -73,13 +76,19 @@ class LivePreview(pg.GraphicsLayoutWidget):
     def dispose(self) -> None:
         pass
 
-    def show_frames(self, fs) -> None:
-        rgb = fs.color[..., ::-1]  # BGR -> RGB view, no copy here
-        self.color_item.setImage(rgb, autoLevels=False, levels=(0, 255))
-        depth = fs.depth_mm
-        depth[depth <= 0] = np.nan  # no depth shows black (transparent over the black background)
-        self.depth_item.setImage(depth, autoLevels=False, levels=DEPTH_RANGE_MM)
+    def prepare(self, fs):
+        """(colour, depth) for the views: uint8 RGB, shrunk to the views' widths. Any
+        thread (no Qt)."""
+        return (shrink(fs.color, CAMERA_VIEW_MAX_W, cv2.INTER_AREA, rgb=True),
+                depth_view(fs.depth_mm, DEPTH_VIEW_MAX_W, DEPTH_RANGE_MM, self.depth_lut))
+
+    def show_frames(self, fs, prepared=None) -> None:
+        color, depth = prepared if prepared is not None else self.prepare(fs)
+        self.color_item.setImage(color, autoLevels=False, levels=None)   # shown as it is
+        self.depth_item.setImage(depth, autoLevels=False, levels=None)
         if not self._sized:
+            self.color_item.setRect(0, 0, fs.color.shape[1], fs.color.shape[0])   # frame pixels, whatever the shrink
+            self.depth_item.setRect(0, 0, fs.depth_raw.shape[1], fs.depth_raw.shape[0])
             self.color_view.autoRange(padding=0)
             self.depth_view.autoRange(padding=0)
             self._sized = True
@@ -166,6 +175,7 @@ class DevicesPage(QWidget):
         lv.addWidget(proj)
         lv.addStretch(1)
         self.preview = LivePreview()
+        controller.preview_prepare = self.preview.prepare   # on the pump's thread
         split = QSplitter(Qt.Orientation.Horizontal)
         split.addWidget(left)
         split.addWidget(self.preview)
@@ -348,9 +358,9 @@ class DevicesPage(QWidget):
 
     def _pull_frame(self) -> None:
         pump = self.controller.pump
-        fs = pump.take() if pump is not None else None
+        fs, prepared = pump.take_prepared() if pump is not None else (None, None)
         if fs is not None:
-            self.preview.show_frames(fs)
+            self.preview.show_frames(fs, prepared)
 
     def _open_projector(self) -> None:
         if not self.controller.open_projector():

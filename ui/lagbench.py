@@ -182,10 +182,9 @@ def _preview_run(win, spin, seconds: float, watch: bool) -> dict:
 
     page = win.devices_page
     page.timer.stop()
-    win.controller.pump.stop()  # nothing runs: the host's own noise
+    win.controller.pause_preview()  # nothing runs: the host's own noise
     row = probed(spin, seconds / 2, watch, "idle")
-    win.controller.pump = type(win.controller.pump)(win.controller.device.source, win.controller.output.apply_pending)
-    win.controller.pump.start()
+    win.controller.resume_preview()   # a new pump, as the app makes it
     page.timer.start()
     spin(0, lambda: win.controller.pump.frames_read >= 1)
     n0 = page.preview.frames_shown

@@ -44,6 +44,7 @@ from app.content import SymbolScene
 from app.session import Event, Session, StepStatus
 from ui.controller import DeviceController, fit_1to1
 from ui.devices_page import DEPTH_RANGE_MM
+from ui.live_views import CAMERA_VIEW_MAX_W, DEPTH_VIEW_MAX_W, PROJECTOR_VIEW_MAX_W
 
 #: the content picker's choices (in the combo's order)
 CONTENT_CHOICES = {"grid": "metric grid (50 mm)", "symbols": "symbols", "image": "image file ...",
@@ -51,10 +52,6 @@ CONTENT_CHOICES = {"grid": "metric grid (50 mm)", "symbols": "symbols", "image":
 #: symbol colours offered (BGR)
 COLOURS = {"white": (255, 255, 255), "red": (0, 0, 255), "green": (0, 255, 0), "blue": (255, 0, 0),
            "yellow": (0, 255, 255), "cyan": (255, 255, 0)}
-#: largest widths the views are shown at (bigger frames are shrunk first: the GUI thread stays cheap)
-PROJECTOR_VIEW_MAX_W = 960
-CAMERA_VIEW_MAX_W = 640
-DEPTH_VIEW_MAX_W = 424
 #: the views are updated at most this often (the projector window gets every frame)
 VIEWS_MAX_FPS = 30.0
 DOTS_SPACING_MM = 50.0

@@ -26,6 +26,11 @@ import numpy as np
 
 from app.viz import depth_rgb
 
+#: largest widths the views are shown at (bigger frames are shrunk first)
+PROJECTOR_VIEW_MAX_W = 960
+CAMERA_VIEW_MAX_W = 640
+DEPTH_VIEW_MAX_W = 424
+
 
 def shrink(img: np.ndarray, max_w: int, interpolation: int, rgb: bool) -> np.ndarray:
     """A new image: ``img`` shrunk by the smallest integer factor that makes it at
@@ -37,6 +42,12 @@ def shrink(img: np.ndarray, max_w: int, interpolation: int, rgb: bool) -> np.nda
     if rgb and out.ndim == 3:
         return cv2.cvtColor(out, cv2.COLOR_BGR2RGB)
     return out.copy() if out is img else out
+
+
+def depth_view(depth_mm: np.ndarray, max_w: int, depth_range_mm: tuple[float, float], lut: np.ndarray) -> np.ndarray:
+    """A depth map shrunk to at most ``max_w`` wide (nearest: no depth mixed into a
+    neighbour's) in false colour (:func:`app.viz.depth_rgb`)."""
+    return depth_rgb(shrink(depth_mm, max_w, cv2.INTER_NEAREST, rgb=False), *depth_range_mm, lut)
 
 
 @dataclass
@@ -140,8 +151,7 @@ class ViewFeeder:
             surf = p.surface_mm if p is not None else None
             if surf is not None and surf is not self._surface_done:
                 self._surface_done = surf
-                small = shrink(surf, self.widths[2], cv2.INTER_NEAREST, rgb=False)
-                v.depth = depth_rgb(small, *self.depth_range_mm, self.lut)
+                v.depth = depth_view(surf, self.widths[2], self.depth_range_mm, self.lut)
                 v.depth_size = surf.shape[1::-1]
             if v.frame is None and v.camera is None and v.depth is None:
                 return False

@@ -112,17 +112,24 @@ class FramePump(QThread):
 
     ``before_read`` (optional, called on the pump thread before every read) lets
     the owner hand work to the device's thread, e.g. the image the virtual
-    projector should show next.
+    projector should show next. ``prepare`` (optional, called on the pump thread
+    with each frame set) makes what a view needs from it (e.g. the preview's
+    finished images), so the GUI thread does not: :meth:`take_prepared` gives both.
     """
 
     failed = Signal(str)
 
-    def __init__(self, source, before_read: Callable[[], None] | None = None, parent=None) -> None:
+    def __init__(self, source, before_read: Callable[[], None] | None = None, parent=None,
+                 prepare: Callable[[Any], Any] | None = None) -> None:
         super().__init__(parent)
         self.source = source
         self.before_read = before_read
+        self.prepare = prepare
+        #: why the last ``prepare`` failed ("" if none has; the frame set still comes, unprepared)
+        self.prepare_error = ""
         self._lock = threading.Lock()
         self._latest = None
+        self._latest_prepared = None
         self._seq = 0
         self._taken = 0
         self._stop = threading.Event()
@@ -150,17 +157,29 @@ class FramePump(QThread):
             except Exception as exc:  # shown to the operator, the pump stops
                 self.failed.emit(f"{type(exc).__name__}: {exc}")
                 return
+            prepared = None
+            if self.prepare is not None:
+                try:
+                    prepared = self.prepare(fs)
+                except Exception as exc:
+                    self.prepare_error = f"{type(exc).__name__}: {exc}"
             with self._lock:
                 self._latest = fs
+                self._latest_prepared = prepared
                 self._seq += 1
 
     def take(self):
         """The newest frame set if one arrived since the last call, else None."""
+        return self.take_prepared()[0]
+
+    def take_prepared(self):
+        """(newest frame set, what ``prepare`` made of it) if one arrived since the last
+        take, else (None, None)."""
         with self._lock:
             if self._seq == self._taken:
-                return None
+                return None, None
             self._taken = self._seq
-            return self._latest
+            return self._latest, self._latest_prepared
 
     def latest(self):
         """(sequence number, newest frame set) without taking it (several views may watch

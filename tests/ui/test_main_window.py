@@ -83,7 +83,7 @@ def test_connect_shows_live_colour_and_depth_with_fixed_levels(qtbot, win):
     page = win.devices_page
     seen = []
     show = page.preview.show_frames
-    page.preview.show_frames = lambda fs: (seen.append(fs), show(fs))
+    page.preview.show_frames = lambda fs, prepared=None: (seen.append(fs), show(fs, prepared))
     items = (page.preview.color_item, page.preview.depth_item)
     connect(qtbot, win, frames=3)
     assert win.session.steps["devices"].state == "ok"
@@ -91,11 +91,19 @@ def test_connect_shows_live_colour_and_depth_with_fixed_levels(qtbot, win):
     fs = seen[-1]
     color = page.preview.color_item.image
     assert color.shape == (180, 320, 3) and np.array_equal(color, fs.color[..., ::-1])  # shown as RGB
+    # the depth in false colour over the fixed range: the colour bar's own map for each depth
+    # (to within one of its 256 steps, where it changes by at most 8), no depth black
     depth = page.preview.depth_item.image
     valid = fs.depth_raw > 0
-    assert np.array_equal(depth[valid], fs.depth_mm[valid]) and np.isnan(depth[~valid]).all()
-    assert tuple(page.preview.depth_item.levels) == DEPTH_RANGE_MM
-    assert tuple(page.preview.color_item.levels) == (0, 255)
+    lo, hi = DEPTH_RANGE_MM
+    d = fs.depth_mm
+    want = page.preview.depth_bar.colorMap().map(np.clip((d[valid] - lo) / (hi - lo), 0, 1), mode="byte")[:, :3]
+    assert depth.shape == d.shape + (3,) and not depth[~valid].any()
+    assert np.abs(depth[valid].astype(int) - want.astype(int)).max() <= 9
+    assert tuple(page.preview.depth_bar.values) == DEPTH_RANGE_MM
+    # made on the pump's thread, shown as they are (no levels, no lookup table)
+    assert win.controller.pump.prepare == page.preview.prepare and win.controller.pump.prepare_error == ""
+    assert all(it.levels is None and it.lut is None for it in (page.preview.color_item, page.preview.depth_item))
     assert (page.preview.color_item, page.preview.depth_item) == items  # one image item per view, reused
     assert win.next_button.isEnabled()
 
@@ -106,7 +114,7 @@ def test_test_pattern_reaches_the_simulated_camera(qtbot, win):
     page = win.devices_page
     seen = []
     show = page.preview.show_frames
-    page.preview.show_frames = lambda fs: (seen.append(fs), show(fs))
+    page.preview.show_frames = lambda fs, prepared=None: (seen.append(fs), show(fs, prepared))
     page.test_pattern.click()
     assert "test pattern shown (480x270 px)" in page.projector_status.text()
     n = rig.config.projector_latency_frames
