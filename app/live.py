@@ -116,6 +116,9 @@ class LivePipeline:
         #: the frame set whose image was shown last (pipelined, one behind last_frameset
         #: while the next is being refined)
         self.shown_frameset = None
+        #: the coarse map of the frame being shown (read it from the projector's ``show``:
+        #: when pipelined, the warper's own ``coarse`` may already be the next frame's)
+        self.shown_coarse = None
         #: threaded mode: refine + warp map of the next frame on one thread while the
         #: previous frame is rendered and shown on another (see :meth:`start`)
         self.pipelined = bool(pipelined)
@@ -234,6 +237,7 @@ class LivePipeline:
         t1 = time.perf_counter()
         self._out = self.warper.apply(content, dst=self._out, warp=warp, threads=threads)
         t2 = time.perf_counter()
+        self.shown_coarse = (warp if warp is not None else self.warper.current_warp()).coarse
         self.projector.show(self._out)
         t3 = time.perf_counter()
         # a new warp's fixed-point maps are made inside apply, strip by strip with the remap

@@ -400,3 +400,28 @@ def test_plane_at_projector_px_follows_the_full_resolution_map(setup):
     assert checked > 50
     with pytest.raises(ValueError, match="coarse map"):
         plane_at_projector_px(w.coarse[:-1], w.us, w.vs, live.grid, 10.0, 10.0)
+
+
+def test_the_map_read_at_show_is_the_one_that_made_the_frame_when_pipelined(setup):
+    """Pipelined, frame N+1's map is made while frame N is shown: what the projector's
+    ``show`` reads as the frame's map (``shown_coarse``) must be frame N's."""
+    rig, cal, area = setup
+    seen = []
+
+    class Out:
+        size = rig.projector.size
+
+        def show(self, img):
+            seen.append((live.shown_coarse, live.warper.coarse))
+
+    live = LivePipeline(rig.camera, Out(), cal, GridContent(), area=area)
+    a = live._surface_stage(rig.camera.read())
+    b = live._surface_stage(rig.camera.read())        # the next frame's map, made before a is shown
+    assert a[4].coarse is not b[4].coarse and live.warper.coarse is b[4].coarse
+    live._show_stage(a)
+    live._show_stage(b)
+    (shown_a, warper_at_a), (shown_b, _) = seen
+    assert shown_a is a[4].coarse and warper_at_a is b[4].coarse   # the warper's own was already b's
+    assert shown_b is b[4].coarse
+    live.step()                                                     # one frame after the other: the same
+    assert seen[-1][0] is seen[-1][1]

@@ -424,9 +424,9 @@ class LivePage(QWidget):
             self.controller.resume_preview()
             self.note.setText(f"cannot start live: {exc}")
             return False
-        warper, grid = self.pipeline.warper, self.pipeline.grid
-        # the map that made each frame travels with it (read on the worker thread, right after the remap)
-        self.output.tag = lambda: (warper.coarse, warper.us, warper.vs, grid)
+        pipe, warper, grid = self.pipeline, self.pipeline.warper, self.pipeline.grid
+        # the map that made each frame travels with it (read on the show thread, inside show)
+        self.output.tag = lambda: (pipe.shown_coarse, warper.us, warper.vs, grid)
         self.pipeline.start()
         self._start_feeder(self.pipeline)
         if self.content_router is not None:
@@ -598,10 +598,9 @@ class LivePage(QWidget):
         mm through the content grid (:func:`app.live.plane_at_projector_px`). This is
         exact, not an approximation through the surface: content drawn at the returned
         position is drawn at the clicked projector pixel (so it lands where the operator
-        points on the real surface), under either viewing model. The map is the
-        warper's as the frame was shown; were the pipeline to overlap frames (the next
-        frame's map made while this one is shown), it could be one frame newer than the
-        frame on view: the surface's change over one frame."""
+        points on the real surface), under either viewing model. The map is the one
+        that made the frame on view (``LivePipeline.shown_coarse``), also when the
+        pipeline already works on the next frame."""
         from app.live import plane_at_projector_px
 
         if self._click_map is None or self._click_map[0] is None:

@@ -118,13 +118,15 @@ def _coarse_grid(size: tuple[int, int], step: int):
 class _Warp:
     """One frame's warp as :meth:`_MapBase.update` leaves it (never modified after):
     the padded coarse crop ``sub`` and the projector pixels ``crop`` = (x0, x1, y0, y1)
-    it covers (empty when no content can show)."""
+    it covers (empty when no content can show); ``coarse`` is that frame's whole
+    coarse map (the warper's ``coarse`` then)."""
 
-    __slots__ = ("sub", "crop")
+    __slots__ = ("sub", "crop", "coarse")
 
-    def __init__(self, sub, crop) -> None:
+    def __init__(self, sub, crop, coarse=None) -> None:
         self.sub = sub
         self.crop = crop
+        self.coarse = coarse
 
 
 class _StripJob:
@@ -255,7 +257,7 @@ class _MapBase:
         self.coarse = c
         w, h = self.proj_size
         if not self._aligned:
-            self._warp = _Warp(c, (0, w, 0, h))
+            self._warp = _Warp(c, (0, w, 0, h), c)
             return
         # only the projector pixels whose coarse neighbours can see the content are
         # resampled (the rest is black): nodes two beyond the last one inside the
@@ -264,14 +266,14 @@ class _MapBase:
         gw, gh = self.grid.size_px
         inside = (c[..., 0] > -2) & (c[..., 0] < gw + 1) & (c[..., 1] > -2) & (c[..., 1] < gh + 1)
         if not inside.any():
-            self._warp = _Warp(c[:0, :0], (0, 0, 0, 0))
+            self._warp = _Warp(c[:0, :0], (0, 0, 0, 0), c)
             return
         rows, cols = np.nonzero(inside.any(axis=1))[0], np.nonzero(inside.any(axis=0))[0]
         a, b = max(cols[0] - 2, 0), min(cols[-1] + 3, nx)
         ia, ib = max(rows[0] - 2, 0), min(rows[-1] + 3, ny)
         x0, x1 = int(a * s), int(min((b - 2) * s, w))
         y0, y1 = int(ia * s), int(min((ib - 2) * s, h))
-        self._warp = _Warp(np.ascontiguousarray(c[ia:ib, a:b]), (x0, x1, y0, y1))
+        self._warp = _Warp(np.ascontiguousarray(c[ia:ib, a:b]), (x0, x1, y0, y1), c)
 
     # --- fixed-point maps ----------------------------------------------------------------------
     def _strips(self, warp: _Warp):
