@@ -135,6 +135,8 @@ class MainWindow(QMainWindow):
                                                    f"closed (Devices: put it back when the screen returns)"))
         self._shut_down = False
         self._startup: tuple[str, bool] | None = None
+        self._startup_pending = False
+        self.controller.connected.connect(self._check_connected_device)
         self._refresh_sidebar()
         self._show_step(self.session.current_step)
 
@@ -188,6 +190,9 @@ class MainWindow(QMainWindow):
     def show_error(self, title: str, text: str) -> None:
         QMessageBox.warning(self, title, text)
 
+    def show_warning(self, title: str, text: str) -> None:
+        QMessageBox.warning(self, title, text)
+
     def ask_go_live(self, text: str, mismatch: bool) -> bool:
         """The start-up offer: go straight to Live? (No is the default when the devices differ.)"""
         Yes, No = QMessageBox.StandardButton.Yes, QMessageBox.StandardButton.No
@@ -207,8 +212,31 @@ class MainWindow(QMainWindow):
         self.session.set_calibration(cal, path=str(path), dirty=False)
         mark_steps_from_calibration(self.session, cal, Path(path).name)
         self.settings.setValue("calibration_path", str(path))
-        self.statusBar().showMessage(f"calibration loaded from {path}", 10000)
+        mismatch = self.calibration_mismatch()
+        if mismatch:
+            # the operator chose the file: it is loaded, but never without saying so
+            self.show_warning("Calibration of another device",
+                              f"The calibration {Path(path).name} is loaded, but {mismatch}. Content would land in "
+                              f"the wrong place with another device's calibration: connect the device it was made "
+                              f"with, or calibrate this one (steps 2-4).")
+            self.statusBar().showMessage(f"calibration loaded from {path}, although {mismatch}", 0)
+        else:
+            self.statusBar().showMessage(f"calibration loaded from {path}", 10000)
         return True
+
+    def calibration_mismatch(self) -> str:
+        """Why the session's calibration does not belong to the connected camera ("" when
+        it does, or when no calibration or no camera is there to compare)."""
+        cal, dev = self.session.calibration, self.controller.device
+        if cal is None or dev is None:
+            return ""
+        return device_mismatch(cal.device, getattr(dev.source, "identity", None))
+
+    def _check_connected_device(self, _what: str) -> None:
+        """A camera connected while a calibration is loaded: say so if it is another device's."""
+        mismatch = self.calibration_mismatch()
+        if mismatch and not self._startup_pending:   # the start-up offer names it itself
+            self.statusBar().showMessage(f"the loaded calibration does not fit this camera: {mismatch}", 0)
 
     def save_calibration(self, ask: bool = False) -> bool:
         cal = self.session.calibration
@@ -236,10 +264,12 @@ class MainWindow(QMainWindow):
         option, unless the calibration was made with another device: then ask, naming both).
         The calibration is loaded when the operator accepts (already loaded: ``--calib``)."""
         self._startup = (str(path), bool(live))
+        self._startup_pending = True
         self.controller.connected.connect(self._startup_connected)
 
     def _startup_connected(self, _what: str) -> None:
         self.controller.connected.disconnect(self._startup_connected)
+        self._startup_pending = False
         QTimer.singleShot(0, self.offer_live)
 
     def offer_live(self) -> bool:

@@ -80,3 +80,27 @@ def test_device_mismatch_rules():
     assert "serial 222" in device_mismatch({"name": "Intel RealSense D435", "serial": "222"}, here)
     assert "does not record" in device_mismatch({"kind": "images", "name": "pics", "serial": ""}, here)
     assert "does not say" in device_mismatch({"serial": "111"}, None)
+
+
+def test_file_open_of_another_devices_calibration_warns_naming_both(qtbot, settings, tmp_path,
+                                                                    plane_calibration_json):
+    w = window(qtbot, settings)
+    warned = []
+    w.show_warning = lambda title, text: warned.append((title, text))
+    ours = save_calibration(calibration_from_json(plane_calibration_json), tmp_path / "ours.json")
+    cal = calibration_from_json(plane_calibration_json)
+    cal.device = {"kind": "realsense", "name": "Intel RealSense D435", "serial": "123456789012", "firmware": ""}
+    other = save_calibration(cal, tmp_path / "other.json")
+    assert w.open_calibration(str(other)) and warned == []      # no camera yet: nothing to compare
+    w.answer = False
+    connect(qtbot, w)
+    # the camera that connects is not the calibration's: the status bar says so, naming both
+    qtbot.waitUntil(lambda: "123456789012" in w.statusBar().currentMessage(), timeout=10000)
+    assert "serial virtual" in w.statusBar().currentMessage()
+    assert w.open_calibration(str(other))                        # loaded (the operator chose it), with a warning
+    assert len(warned) == 1 and "Intel RealSense D435, serial 123456789012" in warned[0][1]
+    assert "Omnisurface virtual D435, serial virtual" in warned[0][1] and "other.json" in warned[0][1]
+    assert w.session.calibration_path == str(other) and "although" in w.statusBar().currentMessage()
+    assert w.open_calibration(str(ours)) and len(warned) == 1    # this device's own: no warning
+    assert "although" not in w.statusBar().currentMessage()
+    w.close()
