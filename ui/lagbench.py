@@ -1,34 +1,34 @@
 """How long the GUI thread stalls while the Devices step's live preview runs, or
 (``--live``) while the Live step runs the pipeline with its three views.
 
-    python -m ui.lagbench [--live] [--scale 1.0] [--seconds 4] [--runs 3] [--json]
+    python -m ui.lagbench [--live [--fps N]] [--scale 1.0] [--seconds 4] [--runs 3] [--no-watch] [--json]
 
 Offscreen with two screens (the app's and a 1920x1080 projector, on which the
 projector window is open and paints every frame, as in use) unless
-``QT_QPA_PLATFORM`` says otherwise (e.g. ``xcb`` under Xvfb, where the projector
-window goes on the last screen); the virtual rig (wavy wall) at ``--scale``. Each run measures the
-timer-lag probe (a 5 ms timer on the GUI thread, in the app's event loop) first
-idle (the preview stopped: nothing of ours runs), as the host's own baseline, then
-with the preview (or Live) running. Prints the medians over the runs of the worst
-stall, the 99th percentile of tick lateness, the frames shown per second
-(preview; Live: the pipeline's own fps, the frames the GUI put on the projector
-window, and the updates of the three views, at most 30 a second) and
-the camera read time (preview). ``--live`` uses the rig's true calibration with
-the projection area detected on an identical rig. ``--live --fps N`` replays a
-few of the rig's frame sets at N frames a second (fresh timestamps, paced on the
-reading thread as a camera is), so the panel runs at a real sensor's rate (the
-rig itself renders 5-25 fps here) whatever the rig's speed.
+``QT_QPA_PLATFORM`` says otherwise (e.g. ``xcb`` under Xvfb: the projector window
+goes on the last screen); the virtual rig (wavy wall) at ``--scale``. Each run
+measures the timer-lag probe (a 5 ms timer on the GUI thread, in the app's event
+loop) first idle (the preview stopped: nothing of ours runs), as the host's own
+baseline, then with the preview (or Live) running. Prints the medians over the
+runs (``max_over_runs``: the largest) of the worst stall, the 99th percentile of
+tick lateness, the frames shown per second (preview; Live: the pipeline's own
+fps, the frames the GUI put on the projector window, and the updates of the
+three views, at most 30 a second) and the camera read time (preview). ``--live``
+uses the rig's true calibration with the projection area detected on an
+identical rig. ``--live --fps N`` replays a few of the rig's frame sets at N
+frames a second (fresh timestamps, paced on the reading thread as a camera is),
+so the panel runs at a real sensor's rate (the rig itself renders 5-25 fps here).
 
 The machine's own pauses: on a shared virtual machine the whole process is
 sometimes not run for 50-100 ms, which no code of ours can cause or prevent. A
 watcher per CPU at real-time priority (:class:`app.host_pauses.HostPauseWatch`)
-records those pauses while the probe runs; ``*_unexplained_ms`` is the worst
+records those pauses while the probe runs. ``*_unexplained_ms`` is the worst
 stall with the longest one-CPU pause inside it taken out (lenient for us),
-``*_strict_ms`` the worst with only the time when both CPUs were paused taken
-out (lenient for the machine), ``host_pause_ms`` the
-longest pause the watchers saw, and ``realtime`` whether they got real-time
-priority (without it, ``--no-watch`` style figures only: our own load can delay
-them). ``--no-watch`` leaves the watchers out.
+``*_strict_ms`` the worst with only the time when every CPU was paused taken out
+(lenient for the machine), ``*_host_pause_ms`` the longest pause the watchers
+saw, and ``realtime`` whether they got real-time priority (without it our own
+load can delay them, and their figures mean little). ``--no-watch`` leaves the
+watchers out.
 """
 
 from __future__ import annotations
@@ -104,6 +104,9 @@ def main(argv: list[str] | None = None) -> int:
     rows = [_live_run(win, spin, args.seconds, watch) if args.live else _preview_run(win, spin, args.seconds, watch)
             for _ in range(args.runs)]
     res = {k: round(statistics.median(r[k] for r in rows), 2) for k in rows[0] if k != "realtime"}
+    # the medians hide the worst run: its stalls too
+    res["max_over_runs"] = {k: round(max(r[k] for r in rows), 2) for k in rows[0]
+                            if k.endswith(("_worst_ms", "_unexplained_ms", "_strict_ms"))}
     if watch:
         res["realtime"] = all(r["realtime"] for r in rows)
     res.update(scale=args.scale, source_fps=args.fps or "rig", runs=args.runs, seconds=args.seconds, mode="live" if args.live else "preview",

@@ -270,3 +270,36 @@ def test_verify_with_the_camera_on_the_rig_agrees_with_the_ground_truth(qtbot, w
           f"{gt.summary['rmse_mm']:.3f} mm; per dot camera vs truth: median {np.median(diff):.3f}, "
           f"max {diff.max():.3f} mm")
     assert both.sum() >= 18 and diff.max() < 0.5
+
+
+def test_gui_thread_stalls_while_live_runs(qtbot, win):
+    """The issue's target: the GUI thread never stalls for more than 50 ms while Live
+    runs. On a shared virtual machine the whole process is sometimes not run for
+    50-100 ms (a plain Qt loop with nothing to do sees that), so the stalls are
+    measured with the machine's own pauses watched beside them (a real-time watcher
+    per CPU, app.host_pauses) and the part of each stall no pause explains is what
+    must stay under 50 ms. Figures are printed (-s); ``python -m ui.lagbench --live``
+    measures at full resolution and at a sensor's frame rate."""
+    from app.host_pauses import HostPauseWatch
+    from ui.workers import LagProbe
+
+    page = win.live_page
+    start(qtbot, page, frames=3)
+    n0, v0, f0 = page.frames_shown, page.views_shown, page.pipeline.frames
+    probe = LagProbe(5)
+    with HostPauseWatch() as watch:
+        probe.start()
+        qtbot.wait(4000)
+        probe.stop()
+    fps = (page.pipeline.frames - f0) / 4.0
+    lenient, strict = probe.worst_unexplained_ms(watch.pauses), probe.worst_unexplained_ms(watch.pauses, True)
+    print(f"\nGUI lag probe while Live runs (rig scale 0.25, {fps:.1f} fps, {page.views_shown - v0} view updates): "
+          f"{probe.summary()}; host pauses up to {watch.worst_pause_ms():.1f} ms (real-time watchers: "
+          f"{watch.realtime}); worst stall not explained by them {lenient:.1f} ms (strict {strict:.1f} ms)")
+    assert probe.summary()["ticks"] > 300 and fps > 2 and page.frames_shown - n0 > 8
+    assert probe.percentile_ms(99) < 50, f"99th percentile lag {probe.percentile_ms(99):.1f} ms"
+    if not watch.realtime:
+        pytest.skip("no real-time priority for the host-pause watchers here: the worst stall cannot be told "
+                    "from the machine's pauses")
+    assert lenient < 50, f"a GUI stall of {lenient:.1f} ms that no pause of the machine explains"
+    page.stop()
