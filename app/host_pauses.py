@@ -43,14 +43,19 @@ def _watch(cpu: int | None, realtime: bool, min_gap_s: float, conn, stop) -> Non
     except (OSError, AttributeError):  # no permission (not root, no CAP_SYS_NICE) or no such call
         pass
     gaps = []
+    parent = os.getppid()
     last = time.monotonic()
     conn.send(("ready", rt))
+    n = 0
     while not stop.is_set():
         time.sleep(WATCH_SLEEP_S)
         now = time.monotonic()
         if now - last > min_gap_s:
             gaps.append((last, now))
         last = now
+        n += 1
+        if n % 200 == 0 and os.getppid() != parent:   # the parent died without stopping us
+            return
     conn.send(("gaps", gaps))
 
 

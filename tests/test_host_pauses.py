@@ -47,3 +47,37 @@ def test_a_stopped_watcher_records_the_gap():
     assert t0 - 0.01 <= a and b <= t1 + 1.0 and 0.14 <= b - a <= 1.2
     assert paused_within_ms(t0, t1, watch.pauses) >= 140.0
     assert watch.worst_pause_ms() >= 140.0
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity"), reason="per-CPU watchers need Linux")
+def test_watchers_end_when_their_parent_dies_without_stopping_them(tmp_path):
+    """A watcher runs at real-time priority: it must not outlive a parent killed with SIGKILL."""
+    import subprocess
+    import sys
+
+    code = ("import os, sys, time\n"
+            "from app.host_pauses import HostPauseWatch\n"
+            "w = HostPauseWatch().start()\n"
+            "print(' '.join(str(p.pid) for p, _ in w._procs), flush=True)\n"
+            "time.sleep(60)\n")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=root,
+                            env={**os.environ, "PYTHONPATH": root})
+    pids = [int(x) for x in proc.stdout.readline().split()]
+    assert pids
+    proc.kill()
+    proc.wait(10)
+    deadline = time.monotonic() + 10
+    alive = pids
+    while alive and time.monotonic() < deadline:
+        time.sleep(0.1)
+        alive = [p for p in pids if _alive(p)]
+    assert not alive, f"watchers {alive} outlived their parent"
+
+
+def _alive(pid):
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] != "Z"
+    except FileNotFoundError:
+        return False
