@@ -78,11 +78,11 @@ class LiveOutput:
 
     The pipeline renders every frame into the same buffer, so ``show`` copies the
     frame into one of a few buffers of its own: the frame handed out by
-    :meth:`take_tagged` (and by :meth:`peek`) stays as it was until the next take
+    :meth:`take` (and by :meth:`peek`) stays as it was until the next take
     (peek), however many frames come meanwhile (no torn frame on the projector).
 
     ``tag`` (optional, called on the caller's thread with each frame) returns what
-    belongs with the frame (the warp map that made it); :meth:`take_tagged` gives both."""
+    belongs with the frame (the warp map that made it); :meth:`peek` gives both."""
 
     def __init__(self, size: tuple[int, int], sink=None, tag=None) -> None:
         self.size = tuple(size)
@@ -91,7 +91,7 @@ class LiveOutput:
         self._lock = threading.Lock()
         self._latest: np.ndarray | None = None
         self._latest_tag = None
-        self._given: np.ndarray | None = None    # the frame take_tagged handed out last
+        self._given: np.ndarray | None = None    # the frame take handed out last
         self._peeked: np.ndarray | None = None   # the frame peek handed out last
         self._pool: list[np.ndarray] = []
         self._seq = 0
@@ -146,22 +146,19 @@ class LiveOutput:
             w, h = self.size
             self.show(np.zeros((h, w, 3), np.uint8))
 
-    def take_tagged(self):
-        """(frame, tag) if a frame arrived since the last take, else (None, None). The
-        frame is not written again until the next take."""
+    def take(self) -> np.ndarray | None:
+        """The newest frame if one arrived since the last take, else None. The frame is
+        not written again until the next take."""
         with self._lock:
             if self._seq == self._taken:
-                return None, None
+                return None
             self._taken = self._seq
             self._given = self._latest
-            return self._latest, self._latest_tag
-
-    def take(self) -> np.ndarray | None:
-        return self.take_tagged()[0]
+            return self._latest
 
     def peek(self):
         """(seq, frame, tag) of the newest frame, taken or not ((0, None, None) before
-        the first): for a second reader (the Live page's views) beside :meth:`take_tagged`.
+        the first): for a second reader (the Live page's views) beside :meth:`take`.
         The frame is not written again until the next peek."""
         with self._lock:
             self._peeked = self._latest
@@ -279,9 +276,7 @@ class LivePage(QWidget):
         #: the depth view's colour table: the bar's map in 256 steps over DEPTH_RANGE_MM
         self.depth_lut = cmap.getLookupTable(0.0, 1.0, 256, alpha=False, mode="byte")
         self.feeder = None            # ui.live_views.ViewFeeder while frames come
-        self._frame_size = None
-        self._camera_size = None
-        self._depth_size = None
+        self._view_sizes: dict = {}   # image item -> the full frame's (w, h) its rect is set for
         self._click_map = None        # (coarse, us, vs, grid) of the frame on view
         #: projector frames handed to the projector window; updates of the views
         self.frames_shown = 0
@@ -494,26 +489,19 @@ class LivePage(QWidget):
         v = self.feeder.take() if self.feeder is not None else None
         if v is None:
             return
-        # uint8 RGB as it is: no levels, no lookup table (pyqtgraph's fastest path)
         if v.frame is not None:
             self._click_map = v.tag
-            self.frame_item.setImage(v.frame, autoLevels=False, levels=None)
-            if v.frame_size != self._frame_size:  # item coordinates = projector pixel edges, whatever the shrink
-                self.frame_item.setRect(QRectF(0, 0, *v.frame_size))
-                self.vb.autoRange(padding=0)
-                self._frame_size = v.frame_size
-        if v.camera is not None:
-            self.camera_item.setImage(v.camera, autoLevels=False, levels=None)
-            if v.camera_size != self._camera_size:
-                self.camera_item.setRect(QRectF(0, 0, *v.camera_size))
-                self.camera_vb.autoRange(padding=0)
-                self._camera_size = v.camera_size
-        if v.depth is not None:
-            self.depth_item.setImage(v.depth, autoLevels=False, levels=None)
-            if v.depth_size != self._depth_size:
-                self.depth_item.setRect(QRectF(0, 0, *v.depth_size))
-                self.depth_vb.autoRange(padding=0)
-                self._depth_size = v.depth_size
+        for image, size, item, vb in ((v.frame, v.frame_size, self.frame_item, self.vb),
+                                      (v.camera, v.camera_size, self.camera_item, self.camera_vb),
+                                      (v.depth, v.depth_size, self.depth_item, self.depth_vb)):
+            if image is None:
+                continue
+            # uint8 RGB as it is: no levels, no lookup table (pyqtgraph's fastest path)
+            item.setImage(image, autoLevels=False, levels=None)
+            if self._view_sizes.get(item) != size:  # item coordinates: the full frame's pixels, whatever the shrink
+                item.setRect(QRectF(0, 0, *size))
+                vb.autoRange(padding=0)
+                self._view_sizes[item] = size
         self.views_shown += 1
 
     # --- content ---------------------------------------------------------------------------

@@ -98,9 +98,6 @@ class ViewFeeder:
         self._surface_done = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        #: preparations that found something new, and the time each took (ms)
-        self.prepared = 0
-        self.prepare_ms: list[float] = []
         #: why the last preparation failed ("" if none has)
         self.last_error = ""
 
@@ -135,7 +132,6 @@ class ViewFeeder:
         or the GUI's to flush the last frames after the pipeline stopped). True if
         something was new."""
         with self._lock:
-            t0 = time.perf_counter()
             v = Views()
             seq, img, tag = self.output.peek()
             if img is not None and seq != self._seq_done:
@@ -157,9 +153,6 @@ class ViewFeeder:
                 return False
             with self._out_lock:
                 self._pending = v if self._pending is None else self._pending.merged(v)
-            self.prepared += 1
-            self.prepare_ms.append(1000.0 * (time.perf_counter() - t0))
-            del self.prepare_ms[:-500]
             return True
 
     def take(self) -> Views | None:

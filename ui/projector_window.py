@@ -178,9 +178,10 @@ class ProjectorWindow(QObject):
         px = self.widget.pixels
         if px is None:
             return None
-        if sys.byteorder != "little":
-            return px[..., 0].copy() if self._grey else np.ascontiguousarray(px[..., 2::-1])
-        return px[..., 0].copy() if self._grey else np.ascontiguousarray(px[..., :3])
+        if self._grey:
+            return px[..., 0].copy()
+        bgr = px[..., :3] if sys.byteorder == "little" else px[..., 2::-1]   # BGRA or RGBA memory
+        return np.ascontiguousarray(bgr)
 
     # --- placement --------------------------------------------------------------------
     def screen(self) -> QScreen | None:
