@@ -1,7 +1,8 @@
 """How long the GUI thread stalls while the Devices step's live preview runs, or
 (``--live``) while the Live step runs the pipeline with its three views.
 
-    python -m ui.lagbench [--live [--fps N]] [--scale 1.0] [--seconds 4] [--runs 3] [--no-watch] [--json]
+    python -m ui.lagbench [--live [--fps N]] [--scale 1.0] [--seconds 4] [--runs 3] [--breakdown]
+                          [--no-watch] [--json]
 
 Offscreen with two screens (the app's and a 1920x1080 projector, on which the
 projector window is open and paints every frame, as in use) unless
@@ -13,7 +14,9 @@ baseline, then with the preview (or Live) running. Prints the medians over the
 runs (``max_over_runs``: the largest) of the worst stall, the 99th percentile of
 tick lateness, the frames shown per second (preview; Live: the pipeline's own
 fps, the frames the GUI put on the projector window, and the updates of the
-three views, at most 30 a second) and the camera read time (preview). ``--live``
+three views, at most 30 a second) and the camera read time (preview);
+``--breakdown`` adds each run's worst stalls with how the GUI thread spent them
+(on a CPU, ready but waiting for one, asleep: see :meth:`ui.workers.LagProbe.breakdown`). ``--live``
 uses the rig's true calibration with the projection area detected on an
 identical rig. ``--live --fps N`` replays a few of the rig's frame sets at N
 frames a second (fresh timestamps, paced on the reading thread as a camera is),
@@ -49,6 +52,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--live", action="store_true", help="measure the Live step instead of the Devices preview")
     ap.add_argument("--no-watch", action="store_true", help="no host-pause watchers")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="also print, per run, the worst stalls with how the GUI thread spent them")
     ap.add_argument("--fps", type=float, default=None,
                     help="--live: replay the rig's frames at this rate (a sensor's, e.g. 30 or 90)")
     args = ap.parse_args(argv)
@@ -103,6 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         win.controller.device.source = PacedReplay(win.controller.device.source, args.fps)
     rows = [_live_run(win, spin, args.seconds, watch) if args.live else _preview_run(win, spin, args.seconds, watch)
             for _ in range(args.runs)]
+    stalls = [r.pop("live_worst_stalls") for r in rows]
     res = {k: round(statistics.median(r[k] for r in rows), 2) for k in rows[0] if k != "realtime"}
     # the medians hide the worst run: its stalls too
     res["max_over_runs"] = {k: round(max(r[k] for r in rows), 2) for k in rows[0]
@@ -114,6 +120,8 @@ def main(argv: list[str] | None = None) -> int:
                                  if win.controller.window.is_open() else "closed"))
     win.ask_unsaved = lambda: "discard"
     win.close()
+    if args.breakdown:
+        res["worst_stalls_per_run"] = stalls
     if args.json:
         print(json.dumps(res))
     else:
@@ -177,6 +185,7 @@ def probed(spin, seconds: float, watch: bool, prefix: str) -> dict:
         row.update({f"{prefix}_unexplained_ms": probe.worst_unexplained_ms(w.pauses),
                     f"{prefix}_strict_ms": probe.worst_unexplained_ms(w.pauses, strict=True),
                     f"{prefix}_host_pause_ms": w.worst_pause_ms(), "realtime": w.realtime})
+    row[f"{prefix}_worst_stalls"] = probe.breakdown(3, w.pauses if w is not None else None)
     return row
 
 
@@ -187,6 +196,7 @@ def _preview_run(win, spin, seconds: float, watch: bool) -> dict:
     page.timer.stop()
     win.controller.pause_preview()  # nothing runs: the host's own noise
     row = probed(spin, seconds / 2, watch, "idle")
+    row.pop("idle_worst_stalls")
     win.controller.resume_preview()   # a new pump, as the app makes it
     page.timer.start()
     spin(0, lambda: win.controller.pump.frames_read >= 1)
@@ -215,6 +225,7 @@ def _live_run(win, spin, seconds: float, watch: bool) -> dict:
     page = win.live_page
     win.controller.pause_preview()  # nothing runs: the host's own noise
     idle = probed(spin, seconds / 2, watch, "idle")
+    idle.pop("idle_worst_stalls")
     if not page.start():
         raise RuntimeError(f"Live did not start: {page.note.text()}")
     spin(0, lambda: page.pipeline.frames >= 2)

@@ -12,13 +12,14 @@ worker.
 from __future__ import annotations
 
 import inspect
+import os
 import threading
 import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
-from PySide6.QtCore import QElapsedTimer, QObject, QRunnable, QThread, QThreadPool, QTimer, Signal
+from PySide6.QtCore import QObject, QRunnable, QThread, QThreadPool, QTimer, Signal
 
 
 @dataclass(frozen=True)
@@ -198,7 +199,14 @@ class LagProbe(QObject):
     was busy beyond the interval (a stall), ``lags_ms`` every tick's lateness, and
     ``stalls`` each tick later than 2 ms as ``(t0, t1, lag_ms)`` in
     ``time.monotonic()``, so that the machine's own pauses can be taken out
-    (:meth:`worst_unexplained_ms`, :mod:`app.host_pauses`)."""
+    (:meth:`worst_unexplained_ms`, :mod:`app.host_pauses`).
+
+    Where the kernel keeps scheduler statistics per thread (Linux,
+    ``/proc/thread-self/schedstat``), ``stall_sched`` holds, for each stall, how the
+    GUI thread spent the late tick's interval: ``(cpu_ms, runq_ms)``, the time it
+    ran and the time it was ready but waited for a CPU; the rest of the interval
+    it slept (in the event loop's wait, or blocked on a lock such as Python's
+    GIL). :meth:`breakdown` sums that up for the worst stalls."""
 
     def __init__(self, interval_ms: int = 5, parent=None) -> None:
         super().__init__(parent)
@@ -206,32 +214,57 @@ class LagProbe(QObject):
         self._timer = QTimer(self)
         self._timer.setInterval(interval_ms)
         self._timer.timeout.connect(self._tick)
-        self._clock = QElapsedTimer()
         self._last: float | None = None
         self._last_mono = 0.0
         self.lags_ms: list[float] = []
         self.stalls: list[tuple[float, float, float]] = []
+        self.stall_sched: list[tuple[float, float] | None] = []
+        self._sched_fd: int | None = None
+        self._last_sched: tuple[int, int] | None = None
 
     def start(self) -> None:
         self.lags_ms = []
         self.stalls = []
+        self.stall_sched = []
         self._last = None
-        self._clock.start()
+        self._last_sched = None
+        if self._sched_fd is None:
+            try:   # opened on the GUI thread: thread-self is the thread that opens it
+                self._sched_fd = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
+            except OSError:
+                self._sched_fd = None
         self._timer.start()
 
     def stop(self) -> None:
         self._timer.stop()
+        if self._sched_fd is not None:
+            os.close(self._sched_fd)
+            self._sched_fd = None
+
+    def _sched(self) -> tuple[int, int] | None:
+        if self._sched_fd is None:
+            return None
+        try:
+            run_ns, wait_ns = os.pread(self._sched_fd, 96, 0).split()[:2]
+            return int(run_ns), int(wait_ns)
+        except (OSError, ValueError):
+            return None
 
     def _tick(self) -> None:
-        now = self._clock.nsecsElapsed() / 1e6
-        mono = time.monotonic()
+        mono = time.monotonic()   # one clock for the lateness and the stall's interval
+        now = mono * 1e3
+        sched = self._sched()
         if self._last is not None:
             lag = max(0.0, now - self._last - self.interval_ms)
             self.lags_ms.append(lag)
             if lag > 2.0:
                 self.stalls.append((self._last_mono, mono, lag))
+                prev = self._last_sched
+                self.stall_sched.append(None if sched is None or prev is None else
+                                        ((sched[0] - prev[0]) / 1e6, (sched[1] - prev[1]) / 1e6))
         self._last = now
         self._last_mono = mono
+        self._last_sched = sched
 
     @property
     def worst_ms(self) -> float:
@@ -247,6 +280,25 @@ class LagProbe(QObject):
         from app.host_pauses import unexplained_ms
 
         return max((unexplained_ms(s, pauses, strict) for s in self.stalls), default=0.0)
+
+    def breakdown(self, n: int = 5, pauses=None) -> list[dict[str, float]]:
+        """The ``n`` worst stalls (by what the machine's ``pauses`` leave unexplained,
+        else by lateness), each with the GUI thread's interval split into ``cpu_ms``
+        (it ran), ``runq_ms`` (ready, waiting for a CPU) and ``asleep_ms`` (the rest:
+        the event loop's wait, or blocked on a lock or the GIL); None where the
+        kernel gives no per-thread statistics."""
+        from app.host_pauses import unexplained_ms
+
+        rows = []
+        for (t0, t1, lag), sc in zip(self.stalls, self.stall_sched):
+            un = unexplained_ms((t0, t1, lag), pauses) if pauses is not None else lag
+            row = {"lag_ms": round(lag, 2), "unexplained_ms": round(un, 2), "interval_ms": round(1e3 * (t1 - t0), 2)}
+            if sc is not None:
+                row.update(cpu_ms=round(sc[0], 2), runq_ms=round(sc[1], 2),
+                           asleep_ms=round(1e3 * (t1 - t0) - sc[0] - sc[1], 2))
+            rows.append(row)
+        rows.sort(key=lambda r: r["unexplained_ms"], reverse=True)
+        return rows[:n]
 
     def summary(self) -> dict[str, Any]:
         return {"ticks": len(self.lags_ms), "worst_ms": round(self.worst_ms, 2),

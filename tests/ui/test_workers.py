@@ -1,6 +1,7 @@
 """Workers: results, progress, errors and cancel arrive as signals on the GUI thread;
 the lag probe sees a stall of known length."""
 
+import os
 import threading
 import time
 
@@ -97,3 +98,32 @@ def test_lag_probe_measures_a_known_stall(qtbot):
     assert probe.worst_unexplained_ms([[]]) == pytest.approx(max(s[2] for s in probe.stalls))
     others = max((s[2] for s in probe.stalls if s != (t0, t1, lag)), default=0.0)
     assert probe.worst_unexplained_ms([[(t0, t1)]], strict=True) == others
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/thread-self/schedstat"), reason="no per-thread scheduler statistics "
+                    "(Linux /proc/thread-self/schedstat) on this system")
+def test_lag_probe_tells_a_busy_stall_from_a_blocked_one(qtbot):
+    """A stall the GUI thread spends computing shows as CPU time; one it spends
+    blocked (here a sleep, as on a lock or the GIL) shows as asleep."""
+    probe = LagProbe(interval_ms=5)
+    probe.start()
+    qtbot.wait(50)
+    t = time.thread_time()
+    while time.thread_time() - t < 0.08:      # 80 ms of this thread's own CPU time
+        pass
+    qtbot.wait(50)
+    time.sleep(0.08)                          # 80 ms blocked
+    qtbot.wait(50)
+    probe.stop()
+    by_lag = sorted(zip(probe.stalls, probe.stall_sched), key=lambda s: s[0][2], reverse=True)[:2]
+    (busy, busy_sched), (blocked, blocked_sched) = sorted(by_lag, key=lambda s: s[0][0])
+    for (t0, t1, lag), (cpu, runq) in ((busy, busy_sched), (blocked, blocked_sched)):
+        assert lag >= 75 and cpu >= 0 and runq >= 0 and cpu + runq <= 1e3 * (t1 - t0) + 1.0
+    assert busy_sched[0] >= 80                                # the spin: at least its own CPU time
+    assert blocked_sched[0] < 20                              # the sleep: next to no CPU time
+    rows = {r["lag_ms"]: r for r in probe.breakdown(2)}      # the two worst, by lateness
+    assert set(rows) == {round(busy[2], 2), round(blocked[2], 2)}
+    for r in rows.values():
+        assert r["cpu_ms"] + r["runq_ms"] + r["asleep_ms"] == pytest.approx(r["interval_ms"], abs=0.05)
+    assert rows[round(blocked[2], 2)]["asleep_ms"] >= 80 - 20
+    assert rows[round(busy[2], 2)]["asleep_ms"] < rows[round(blocked[2], 2)]["asleep_ms"]
