@@ -14,7 +14,7 @@ from app.session import DeviceChoice, Session, StepStatus
 from app.viz import grid_pattern
 from ui.devices import OpenDevice, open_device
 from ui.projector_window import ProjectorWindow
-from ui.workers import FramePump, Worker
+from ui.workers import FramePump, Worker, favour_gui_thread
 
 
 def fit_1to1(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -166,6 +166,7 @@ class DeviceController(QObject):
                               prepare=self.preview_prepare)
         self.pump.failed.connect(self._pump_failed)
         self.pump.start()
+        favour_gui_thread()   # the pump's thread yields the CPU to the GUI thread
 
     def wait_idle(self, timeout_s: float = 30.0) -> bool:
         """Wait for a pending connect worker (tests and shutdown)."""

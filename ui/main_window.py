@@ -15,6 +15,7 @@ from app.session import STEPS, DeviceChoice, Event, Session, StepStatus
 from calibration.calfile import CalibrationFileError, load_calibration, save_calibration
 from ui.controller import DeviceController
 from ui.devices_page import DevicesPage
+from ui.workers import GuiFirst
 
 STATE_MARK = {"todo": "", "active": "...", "ok": "OK", "failed": "needs work", "unavailable": "not yet available"}
 STATE_COLOUR = {"todo": "#888888", "active": "#d0a020", "ok": "#30a040", "failed": "#d04030", "unavailable": "#888888"}
@@ -74,6 +75,8 @@ class MainWindow(QMainWindow):
         self.session = session or Session()
         self.settings = settings or QSettings("Omnisurface", "omnisurface")
         self.controller = controller or DeviceController(self.session, sim_scale=sim_scale, parent=self)
+        #: every other thread (the pipeline's, the camera's, the workers') yields the CPU to the GUI thread
+        self.gui_first = GuiFirst(parent=self)
         self.setWindowTitle("Omnisurface")
         self.resize(1280, 760)
 

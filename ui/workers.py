@@ -1,5 +1,6 @@
 """Long work off the GUI thread (napari's ``qthreading`` pattern), a live frame
-pump, and a probe that measures how long the GUI thread stalls.
+pump, the GUI thread first in line for a CPU (:class:`GuiFirst`), and a probe
+that measures how long the GUI thread stalls.
 
 The core's long steps are plain Python functions or generators. A generator
 yields progress (a :class:`Progress`, or a float in [0, 1]) or intermediate
@@ -191,6 +192,33 @@ class FramePump(QThread):
     @property
     def frames_read(self) -> int:
         return self._seq
+
+
+def favour_gui_thread() -> int:
+    """Call on the GUI thread: every other thread of this process gets the workers'
+    lower priority (:func:`app.threads.lower_all_but`), so the GUI thread never waits
+    behind them for a CPU. Returns how many threads were lowered now."""
+    from app.threads import lower_all_but
+
+    return lower_all_but(threading.get_native_id())
+
+
+class GuiFirst(QObject):
+    """Keeps the GUI thread first in line for a CPU: :func:`favour_gui_thread` now and
+    every ``period_ms`` (threads come and go: OpenCV's, the strip helpers', the
+    workers'). Code that starts busy threads calls :func:`favour_gui_thread` itself
+    right after, so they never run a second at the GUI thread's priority."""
+
+    def __init__(self, period_ms: int = 1000, parent=None) -> None:
+        super().__init__(parent)
+        self.lowered = favour_gui_thread()
+        self._timer = QTimer(self)
+        self._timer.setInterval(period_ms)
+        self._timer.timeout.connect(self._again)
+        self._timer.start()
+
+    def _again(self) -> None:
+        self.lowered += favour_gui_thread()
 
 
 class LagProbe(QObject):
