@@ -1,7 +1,7 @@
 """How long the GUI thread stalls while the Devices step's live preview runs, or
 (``--live``) while the Live step runs the pipeline with its three views.
 
-    python -m ui.lagbench [--live [--fps N]] [--scale 1.0] [--seconds 4] [--runs 3] [--breakdown]
+    python -m ui.lagbench [--live [--fps N] [--threads]] [--scale 1.0] [--seconds 4] [--runs 3] [--breakdown]
                           [--no-watch] [--json]
 
 Offscreen with two screens (the app's and a 1920x1080 projector, on which the
@@ -21,6 +21,9 @@ uses the rig's true calibration with the projection area detected on an
 identical rig. ``--live --fps N`` replays a few of the rig's frame sets at N
 frames a second (fresh timestamps, paced on the reading thread as a camera is),
 so the panel runs at a real sensor's rate (the rig itself renders 5-25 fps here).
+Live runs the pipeline as the app does, in its child process
+(:mod:`app.live_process`); ``--threads`` runs it on threads of the GUI's process
+instead, to compare.
 
 The machine's own pauses: on a shared virtual machine the whole process is
 sometimes not run for 50-100 ms, which no code of ours can cause or prevent. A
@@ -52,6 +55,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--live", action="store_true", help="measure the Live step instead of the Devices preview")
     ap.add_argument("--no-watch", action="store_true", help="no host-pause watchers")
+    ap.add_argument("--threads", action="store_true",
+                    help="--live: the pipeline on threads of the GUI's process (default: in its child process)")
     ap.add_argument("--breakdown", action="store_true",
                     help="also print, per run, the worst stalls with how the GUI thread spent them")
     ap.add_argument("--fps", type=float, default=None,
@@ -106,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
             ap.error("--fps needs --live")
         win.controller.pause_preview()
         win.controller.device.source = PacedReplay(win.controller.device.source, args.fps)
-    rows = [_live_run(win, spin, args.seconds, watch) if args.live else _preview_run(win, spin, args.seconds, watch)
+    rows = [_live_run(win, spin, args.seconds, watch, args.threads) if args.live else _preview_run(win, spin, args.seconds, watch)
             for _ in range(args.runs)]
     stalls = [r.pop("live_worst_stalls") for r in rows]
     res = {k: round(statistics.median(r[k] for r in rows), 2) for k in rows[0] if k != "realtime"}
@@ -115,7 +120,8 @@ def main(argv: list[str] | None = None) -> int:
                             if k.endswith(("_worst_ms", "_unexplained_ms", "_strict_ms"))}
     if watch:
         res["realtime"] = all(r["realtime"] for r in rows)
-    res.update(scale=args.scale, source_fps=args.fps or "rig", runs=args.runs, seconds=args.seconds, mode="live" if args.live else "preview",
+    res.update(scale=args.scale, source_fps=args.fps or "rig",
+               pipeline=("threads" if args.threads else "process") if args.live else None, runs=args.runs, seconds=args.seconds, mode="live" if args.live else "preview",
                projector_window=(f"{win.controller.window.screen_name} {win.controller.window.size}"
                                  if win.controller.window.is_open() else "closed"))
     win.ask_unsaved = lambda: "discard"
@@ -208,7 +214,7 @@ def _preview_run(win, spin, seconds: float, watch: bool) -> dict:
             "preview_fps": fps, "camera_read_ms": float(np.median(win.controller.pump.read_ms))}
 
 
-def _live_run(win, spin, seconds: float, watch: bool) -> dict:
+def _live_run(win, spin, seconds: float, watch: bool, threads: bool = False) -> dict:
     s = win.session
     if s.calibration is None:
         from app.sim import VirtualRig
@@ -223,6 +229,7 @@ def _live_run(win, spin, seconds: float, watch: bool) -> dict:
         mark_steps_from_calibration(s, cal, "the rig's truth")
         s.set_current_step("live")
     page = win.live_page
+    page.pipeline_in_child = not threads
     win.controller.pause_preview()  # nothing runs: the host's own noise
     idle = probed(spin, seconds / 2, watch, "idle")
     idle.pop("idle_worst_stalls")

@@ -18,7 +18,11 @@ plane frame (mm); a change reaches the running pipeline's warper at its next fra
 virtual rig with its ground truth (:func:`app.evaluate.evaluate`), on real hardware,
 or on the rig when asked, with the camera (:func:`app.verify_camera.verify_with_camera`).
 
-Threads: the pipeline runs on its own threads. Its ``show`` lands in
+Threads: the pipeline's work runs in a child process
+(:class:`app.live_process.ProcessPipeline`; the camera stays in this process, its
+reader sends the depth frames), so its threads never hold this process's GIL
+while the GUI thread paints (``pipeline_in_child = False``: on threads of this
+process, :class:`app.live.LivePipeline`). Either way its ``show`` lands in
 :class:`LiveOutput`, which hands the frame to the virtual rig's projector at once
 (thread-safe) and keeps a copy, with the warp map that made it. The GUI thread's
 timer puts the newest frame on the projector window. The three views are made
@@ -45,6 +49,7 @@ from app.session import Event, Session, StepStatus
 from ui.controller import DeviceController, fit_1to1
 from ui.devices_page import DEPTH_RANGE_MM
 from ui.live_views import CAMERA_VIEW_MAX_W, DEPTH_VIEW_MAX_W, PROJECTOR_VIEW_MAX_W
+from ui.workers import favour_gui_thread
 
 #: the content picker's choices (in the combo's order)
 CONTENT_CHOICES = {"grid": "metric grid (50 mm)", "symbols": "symbols", "image": "image file ...",
@@ -181,6 +186,9 @@ class LivePage(QWidget):
         self.session = session
         self.controller = controller
         self.pipeline = None
+        #: the pipeline's work in a child process (:class:`app.live_process.ProcessPipeline`:
+        #: its threads never hold the GUI process's GIL); False: on threads of this process
+        self.pipeline_in_child = True
         self.output: LiveOutput | None = None
         #: set by :class:`ui.api_bridge.ApiBridge`: content changes go through it (the robot's
         #: symbols are drawn over the operator's content), and each new LiveOutput is shown to it
@@ -405,16 +413,19 @@ class LivePage(QWidget):
             self.note.setText("wait for Verify to finish")
             return False
         from app.live import LivePipeline
+        from app.live_process import ProcessPipeline
 
         tee = self.controller.output
         self.output = LiveOutput(tee.size, tee.sink)
         if self.live_output_created is not None:
             self.live_output_created(self.output)
         self.controller.pause_preview()  # the pipeline reads the camera now
+        kind, extra = (ProcessPipeline, {"surface_max_w": DEPTH_VIEW_MAX_W}) if self.pipeline_in_child else (
+            LivePipeline, {})
         try:
-            self.pipeline = LivePipeline(self.controller.device.source, self.output, self.session.calibration,
-                                         self.content, method=self.method.currentText(), view=self.view_model(),
-                                         freeze_surface=self.freeze.isChecked())
+            self.pipeline = kind(self.controller.device.source, self.output, self.session.calibration, self.content,
+                                 method=self.method.currentText(), view=self.view_model(),
+                                 freeze_surface=self.freeze.isChecked(), **extra)
         except (ValueError, RuntimeError) as exc:
             self.controller.resume_preview()
             self.note.setText(f"cannot start live: {exc}")
@@ -424,6 +435,7 @@ class LivePage(QWidget):
         self.output.tag = lambda: (pipe.shown_coarse, warper.us, warper.vs, grid)
         self.pipeline.start()
         self._start_feeder(self.pipeline)
+        favour_gui_thread()   # the pipeline's and the views' threads yield the CPU to the GUI thread
         if self.content_router is not None:
             self.content_router(self.content)          # the robot API draws its symbols over it
         self.timer.start()

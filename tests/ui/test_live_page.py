@@ -5,6 +5,9 @@ view (checked against the rig's ground truth), the viewing model, and Verify wit
 the camera (forced on the rig) against the ground-truth route. Waits are on
 signals or conditions; the file dialog is patched."""
 
+import os
+import sys
+import threading
 
 import cv2
 import numpy as np
@@ -108,8 +111,10 @@ def test_live_views_projector_depth_and_camera(qtbot, win):
     page.stop()
 
 
-def test_click_in_the_projector_view_places_a_symbol_at_that_plane_position(qtbot, win):
+@pytest.mark.parametrize("in_child", [True, False], ids=["pipeline-process", "pipeline-threads"])
+def test_click_in_the_projector_view_places_a_symbol_at_that_plane_position(qtbot, win, in_child):
     page = win.live_page
+    page.pipeline_in_child = in_child
     W, H = area_of(page).size_mm
     choose_content(page, "symbols")
     assert isinstance(page.content, SymbolScene) and page.content.symbols == []
@@ -138,12 +143,14 @@ def test_click_in_the_projector_view_places_a_symbol_at_that_plane_position(qtbo
     assert abs(expected[2]) < 1.0  # the plane rig: on the plane
     assert np.hypot(*(np.asarray(sym.position_mm) - expected[:2])) < 1.0, (sym.position_mm, expected)
     # 2. the warper's full-resolution map (OpenCV's bilinear) at (u, v), content px -> mm by hand
-    fm = page.pipeline.warper.full_map()
-    c = cv2.remap(fm, np.float32([[u]]), np.float32([[v]]), cv2.INTER_LINEAR)[0, 0]
-    grid = page.pipeline.grid
-    sx, sy = grid.scale
-    by_map = ((c[0] + 0.5) / sx, H - (c[1] + 0.5) / sy)
-    assert np.hypot(*(np.asarray(sym.position_mm) - by_map)) <= 1.0 / sx
+    #    (the warper is in this process only when the pipeline runs on threads here)
+    if not in_child:
+        fm = page.pipeline.warper.full_map()
+        c = cv2.remap(fm, np.float32([[u]]), np.float32([[v]]), cv2.INTER_LINEAR)[0, 0]
+        grid = page.pipeline.grid
+        sx, sy = grid.scale
+        by_map = ((c[0] + 0.5) / sx, H - (c[1] + 0.5) / sy)
+        assert np.hypot(*(np.asarray(sym.position_mm) - by_map)) <= 1.0 / sx
     # the next frames show the red sign at the clicked projector pixel
     iu, iv = int(round(u)), int(round(v))
     qtbot.waitUntil(lambda: page.output._latest[iv, iu, 2] > 200, timeout=30000)
@@ -270,6 +277,32 @@ def test_verify_with_the_camera_on_the_rig_agrees_with_the_ground_truth(qtbot, w
           f"{gt.summary['rmse_mm']:.3f} mm; per dot camera vs truth: median {np.median(diff):.3f}, "
           f"max {diff.max():.3f} mm")
     assert both.sum() >= 18 and diff.max() < 0.5
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice values are Linux's")
+@pytest.mark.parametrize("in_child", [True, False], ids=["pipeline-process", "pipeline-threads"])
+def test_live_threads_yield_the_cpu_to_the_gui_thread(qtbot, win, in_child):
+    """While Live runs, every thread of the pipeline (in its child process, or here), the
+    views' thread, and the virtual rig's process have the workers' lower priority; the
+    GUI thread keeps its own, so it never waits behind them for a CPU."""
+    from app import threads
+
+    gui_nice = threads.nice_of()
+    page = win.live_page
+    page.pipeline_in_child = in_child
+    start(qtbot, page, frames=3)
+    here = {t.name: threads.nice_of(t.native_id) for t in threading.enumerate()
+            if t.name.startswith(("live-", "warp-strips"))}
+    want = {"live-reader", "live-receiver", "live-sender", "live-views"} if in_child else \
+        {"live-reader", "live-surface", "live-show", "live-views"}
+    assert want <= set(here) and all(n >= threads.WORKER_NICE for n in here.values()), here
+    assert threads.nice_of() == gui_nice
+    children = [win.controller.device.source._proc.pid] + ([page.pipeline._proc.pid] if in_child else [])
+    for pid in children:          # every thread of the rig's process (and of the pipeline's)
+        tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+        assert len(tids) >= (3 if pid != children[0] else 1)
+        assert all(os.getpriority(os.PRIO_PROCESS, t) >= threads.WORKER_NICE for t in tids), pid
+    page.stop()
 
 
 def test_gui_thread_stalls_while_live_runs(qtbot, win):
