@@ -231,9 +231,9 @@ class LagProbe(QObject):
 
     Where the kernel keeps scheduler statistics per thread (Linux,
     ``/proc/thread-self/schedstat``), ``stall_sched`` holds, for each stall, how the
-    GUI thread spent the late tick's interval: ``(cpu_ms, runq_ms)``, the time it
-    ran and the time it was ready but waited for a CPU; the rest of the interval
-    it slept (in the event loop's wait, or blocked on a lock such as Python's
+    GUI thread spent the late tick's interval: ``(cpu_ms, runq_ms)``, the time
+    it ran (its own CPU clock) and the time it was ready but waited for a CPU; the
+    rest of the interval it slept (in the event loop's wait, or blocked on a lock such as Python's
     GIL). :meth:`breakdown` sums that up for the worst stalls."""
 
     def __init__(self, interval_ms: int = 5, parent=None) -> None:
@@ -273,10 +273,13 @@ class LagProbe(QObject):
         if self._sched_fd is None:
             return None
         try:
-            run_ns, wait_ns = os.pread(self._sched_fd, 96, 0).split()[:2]
-            return int(run_ns), int(wait_ns)
-        except (OSError, ValueError):
+            wait_ns = os.pread(self._sched_fd, 96, 0).split()[1]
+        except (OSError, ValueError, IndexError):
             return None
+        # the CPU time from the thread's own clock: the kernel's schedstat figure for a
+        # running thread lags by up to a scheduler tick; its run-queue wait is current
+        # (it only grows while the thread waits, and this thread runs now)
+        return time.thread_time_ns(), int(wait_ns)
 
     def _tick(self) -> None:
         mono = time.monotonic()   # one clock for the lateness and the stall's interval

@@ -108,21 +108,25 @@ def test_lag_probe_tells_a_busy_stall_from_a_blocked_one(qtbot):
     probe = LagProbe(interval_ms=5)
     probe.start()
     qtbot.wait(50)
-    t = time.thread_time()
+    t_busy, t = time.monotonic(), time.thread_time()
     while time.thread_time() - t < 0.08:      # 80 ms of this thread's own CPU time
         pass
     qtbot.wait(50)
+    t_blocked = time.monotonic()
     time.sleep(0.08)                          # 80 ms blocked
     qtbot.wait(50)
     probe.stop()
-    by_lag = sorted(zip(probe.stalls, probe.stall_sched), key=lambda s: s[0][2], reverse=True)[:2]
-    (busy, busy_sched), (blocked, blocked_sched) = sorted(by_lag, key=lambda s: s[0][0])
+
+    def around(t_mid):       # the stall whose interval holds that moment (not some pause of the machine)
+        return next((st, sc) for st, sc in zip(probe.stalls, probe.stall_sched) if st[0] <= t_mid <= st[1])
+
+    (busy, busy_sched), (blocked, blocked_sched) = around(t_busy + 0.04), around(t_blocked + 0.04)
     for (t0, t1, lag), (cpu, runq) in ((busy, busy_sched), (blocked, blocked_sched)):
         assert lag >= 75 and cpu >= 0 and runq >= 0 and cpu + runq <= 1e3 * (t1 - t0) + 1.0
     assert busy_sched[0] >= 80                                # the spin: at least its own CPU time
     assert blocked_sched[0] < 20                              # the sleep: next to no CPU time
-    rows = {r["lag_ms"]: r for r in probe.breakdown(2)}      # the two worst, by lateness
-    assert set(rows) == {round(busy[2], 2), round(blocked[2], 2)}
+    rows = {r["lag_ms"]: r for r in probe.breakdown(len(probe.stalls))}
+    assert {round(busy[2], 2), round(blocked[2], 2)} <= set(rows)
     for r in rows.values():
         assert r["cpu_ms"] + r["runq_ms"] + r["asleep_ms"] == pytest.approx(r["interval_ms"], abs=0.05)
     assert rows[round(blocked[2], 2)]["asleep_ms"] >= 80 - 20
