@@ -220,7 +220,6 @@ class LivePipeline:
             t["intersect_ms"] = self.warper.timings.get("intersect_ms", 0.0)
         else:
             t["refine_ms"] = t["intersect_ms"] = t["upsample_ms"] = 0.0
-        self.connected = True
         return frames, t_arrival, t, t0, self.warper.current_warp()
 
     def _show_stage(self, item, threads: int | None = None) -> np.ndarray:
@@ -276,6 +275,7 @@ class LivePipeline:
         except TimeoutError as exc:
             self.last_error = f"no frame within {timeout_s} s ({exc})"
             return False
+        self.connected = True           # a frame came: the device is there (again)
         self.process(fs)
         return True
 
@@ -323,6 +323,8 @@ class LivePipeline:
                 with self._cv:
                     self._cv.notify_all()
                 return
+            self.connected = True    # only this thread marks it (a frame read before the device
+            # went away, processed after, must not mark it back)
             with self._cv:
                 if self._newest is not None:
                     self.dropped += 1          # never processed: stale, dropped

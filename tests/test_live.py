@@ -147,6 +147,23 @@ def test_disconnect_holds_the_surface(setup, mode):
         LivePipeline(rig.camera, rig.projector, cal, GridContent(), area=area, on_disconnect="explode")
 
 
+@pytest.mark.parametrize("pipelined", [True, False])
+def test_threaded_run_stays_disconnected_after_the_last_frame_is_processed(setup, pipelined):
+    """The camera goes away right after a frame was read: that frame is still
+    processed, and the pipeline must not report the camera back because of it."""
+    rig, cal, area = setup
+    live = LivePipeline(FlakySource(rig.camera, 1), rig.projector, cal, GridContent(), area=area,
+                        pipelined=pipelined)
+    live.start()
+    t = time.monotonic()
+    while live.frames < 1 and time.monotonic() - t < 60:
+        time.sleep(0.01)
+    time.sleep(0.2)
+    live.stop()
+    assert live.frames == 1
+    assert not live.connected and not live.stats()["connected"] and "unplugged" in live.last_error
+
+
 class FastSource:
     """Serves pre-rendered frame sets as fast as asked (a camera faster than the pipeline)."""
 
