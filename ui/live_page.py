@@ -488,7 +488,9 @@ class LivePage(QWidget):
             self.frames_shown += 1
         self._show_views()
         p = self.pipeline
-        if p is not None and img is not None and self.frames_shown % 5 == 1:
+        # the figures every 5th frame; and when no frame comes because the camera (or the
+        # pipeline's process) is gone, so that the operator reads why
+        if p is not None and (img is not None and self.frames_shown % 5 == 1 or img is None and not p.connected):
             s = p.stats()
             fps = f"{s['fps']:.1f}" if s["fps"] else "-"
             lat = f"{s['latency_ms']:.0f}" if s["latency_ms"] is not None else "-"

@@ -279,6 +279,27 @@ def test_verify_with_the_camera_on_the_rig_agrees_with_the_ground_truth(qtbot, w
     assert both.sum() >= 18 and diff.max() < 0.5
 
 
+@pytest.mark.parametrize("in_child", [True, False], ids=["pipeline-process", "pipeline-threads"])
+def test_the_camera_going_away_is_said_and_the_last_image_stays(qtbot, win, monkeypatch, in_child):
+    from app.devices.base import DeviceDisconnected
+
+    page = win.live_page
+    page.pipeline_in_child = in_child
+    start(qtbot, page, frames=2)
+    last = page.output._latest.copy()
+
+    def unplugged(timeout_s=1.0):
+        raise DeviceDisconnected("the camera was unplugged")
+
+    monkeypatch.setattr(win.controller.device.source, "read", unplugged)
+    qtbot.waitUntil(lambda: "unplugged" in page.stats.text(), timeout=30000)
+    assert not page.pipeline.stats()["connected"]
+    qtbot.wait(300)
+    assert page.output._latest.any()             # frozen (the default), not blanked
+    assert page.output._latest.shape == last.shape
+    page.stop()
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice values are Linux's")
 @pytest.mark.parametrize("in_child", [True, False], ids=["pipeline-process", "pipeline-threads"])
 def test_live_threads_yield_the_cpu_to_the_gui_thread(qtbot, win, in_child):
