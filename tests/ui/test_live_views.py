@@ -9,7 +9,7 @@ import pyqtgraph as pg
 
 from app.viz import depth_rgb
 from ui.live_page import LiveOutput
-from ui.live_views import ViewFeeder, shrink
+from ui.live_views import ViewFeeder
 
 
 def frame(value, size=(64, 48)):
