@@ -114,6 +114,8 @@ class ProcessPipeline:
         self._commands: deque = deque()
         self._frame_msg = None
         self._sender: threading.Thread | None = None
+        self._dead = False
+        self._content_lock = threading.Lock()
         self._stop = threading.Event()
         self._proc = None
         self._conn = None
@@ -126,26 +128,44 @@ class ProcessPipeline:
     # --- control --------------------------------------------------------------------------------
     def start(self) -> None:
         """Start the child and the threads here; returns at once (frames follow once the
-        child is ready)."""
+        child is ready). ``RuntimeError`` (with nothing left behind) if it cannot."""
         if self._proc is not None:
             raise RuntimeError("the live pipeline is already running")
         w, h = self.projector.size
-        fd, self._path = tempfile.mkstemp(prefix="omnisurface-live-", suffix=".frames",
-                                          dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
-        os.close(fd)
-        self._slots = np.memmap(self._path, np.uint8, "w+", shape=(SLOTS, h, w, 3))
-        ctx = mp.get_context("spawn")
-        self._conn, child = ctx.Pipe()
         self._stop.clear()
         self._ready.clear()
-        self._commands.clear()
-        self._frame_msg = None
+        self._dead = False
+        self.connected, self.last_error = True, None
+        with self._out_cv:
+            self._commands.clear()
+            self._frame_msg = None
         self._contents = {}
-        self.set_content(self._content)   # the first command: not in the start arguments, which are
-        # written to the child while it imports (the GUI thread would wait for that with a large image)
-        self._proc = ctx.Process(target=_serve, name="omnisurface-live",
-                                 args=(child, self._path, (w, h), self.cal, self._freeze, self._settings), daemon=True)
-        self._proc.start()
+        child = None
+        try:
+            fd, self._path = tempfile.mkstemp(prefix="omnisurface-live-", suffix=".frames",
+                                              dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
+            try:
+                if hasattr(os, "posix_fallocate"):   # the room now, or a clear error (not a crash later)
+                    os.posix_fallocate(fd, 0, SLOTS * h * w * 3)
+            finally:
+                os.close(fd)
+            self._slots = np.memmap(self._path, np.uint8, "r+", shape=(SLOTS, h, w, 3))
+            ctx = mp.get_context("spawn")
+            self._conn, child = ctx.Pipe()
+            self.set_content(self._content)   # the first command: not in the start arguments, which
+            # are written to the child while it imports (the GUI thread would wait with a large image)
+            settings = dict(self._settings, view=self.warper.view)
+            proc = ctx.Process(target=_serve, name="omnisurface-live",
+                               args=(child, self._path, (w, h), self.cal, self._freeze, settings), daemon=True)
+            proc.start()
+        except Exception as exc:
+            for c in (self._conn, child):
+                if c is not None:
+                    c.close()
+            self._conn, self._slots = None, None
+            self._unlink()
+            raise RuntimeError(f"the live pipeline's process could not start: {exc}") from exc
+        self._proc = proc
         child.close()
         self._receiver = threading.Thread(target=self._receive_loop, name="live-receiver", daemon=True)
         self._sender = threading.Thread(target=self._send_loop, args=(self._conn,), name="live-sender", daemon=True)
@@ -158,22 +178,28 @@ class ProcessPipeline:
         return self._ready.wait(timeout_s)
 
     def stop(self, timeout_s: float = 5.0) -> None:
+        """Stop the child and the threads here, within about ``timeout_s`` in all (a
+        child that does not stop by then is terminated)."""
+        end = time.monotonic() + timeout_s
+        left = lambda: max(0.05, end - time.monotonic())  # noqa: E731
         self._stop.set()
         if self._reader is not None:
-            self._reader.join(timeout_s)
+            self._reader.join(left())
         self._send(("stop", None))
         if self._receiver is not None:
-            self._receiver.join(timeout_s)       # until the child says it stopped (or is gone)
+            self._receiver.join(left())          # until the child says it stopped (or is gone)
+        if self._proc is not None:
+            self._proc.join(left())
+            if self._proc.is_alive():
+                self._proc.terminate()           # its pipe closes: the receiver ends too
+                self._proc.join(2.0)
+        if self._receiver is not None:
+            self._receiver.join(2.0)
         with self._out_cv:
-            self._commands.append(None)          # the sender's end
+            self._commands.append((None, None))  # the sender's end
             self._out_cv.notify_all()
         if self._sender is not None:
-            self._sender.join(timeout_s)
-        if self._proc is not None:
-            self._proc.join(timeout_s)
-            if self._proc.is_alive():
-                self._proc.terminate()
-                self._proc.join(timeout_s)
+            self._sender.join(2.0)
         if self._conn is not None:
             self._conn.close()
         self._reader = self._receiver = self._sender = self._proc = self._conn = None
@@ -184,20 +210,26 @@ class ProcessPipeline:
         if self._path is not None:
             try:
                 os.unlink(self._path)
-            except OSError:
+                self._path = None
+            except FileNotFoundError:
+                self._path = None
+            except OSError:       # (Windows: still mapped) tried again at stop
                 pass
-            self._path = None
 
     def _send(self, msg, frame: bool = False) -> None:
-        """Queue ``msg`` for the child (pickled here, on the caller's thread; ``frame``:
-        replaces a frame not sent yet)."""
-        if not isinstance(msg, bytes):
-            msg = _dumps(msg)
+        """Queue ``msg`` (a tuple, or ``(kind, pickled)``) for the child, pickled here on
+        the caller's thread. A frame replaces a frame not sent yet, a content a content
+        not sent yet; nothing is queued once the child is gone."""
+        kind, data = (msg[0], _dumps(msg)) if not isinstance(msg[1], bytes) else msg
         with self._out_cv:
+            if self._dead:
+                return
             if frame:
-                self._frame_msg = msg
+                self._frame_msg = data
             else:
-                self._commands.append(msg)
+                if kind == "content":
+                    self._commands = deque(c for c in self._commands if c[0] != "content")
+                self._commands.append((kind, data))
             self._out_cv.notify_all()
 
     def _send_loop(self, conn) -> None:
@@ -206,15 +238,35 @@ class ProcessPipeline:
                 while not self._commands and self._frame_msg is None:
                     self._out_cv.wait()
                 if self._commands:
-                    msg = self._commands.popleft()
-                    if msg is None:
+                    kind, data = self._commands.popleft()
+                    if kind is None:
                         return
                 else:
-                    msg, self._frame_msg = self._frame_msg, None
+                    data, self._frame_msg = self._frame_msg, None
             try:
-                conn.send_bytes(msg)
-            except (OSError, ValueError):    # the child is gone: the receiver says so
+                conn.send_bytes(data)
+            except (OSError, ValueError):    # the child is gone
+                self._gone("the live pipeline's process ended unexpectedly")
                 return
+
+    def _gone(self, why: str) -> None:
+        """The child is gone (not stopped by us): nothing more is sent; said; blanked
+        when the output blanks on a disconnect."""
+        with self._out_cv:
+            first = not self._dead
+            self._dead = True
+            self._commands.clear()
+            self._frame_msg = None
+        if self._stop.is_set() or not first:
+            return
+        self.connected = False
+        self.last_error = why
+        if self.on_disconnect == "blank":
+            w, h = self.projector.size
+            try:
+                self.projector.show(np.zeros((h, w, 3), np.uint8))
+            except Exception:
+                pass
 
     # --- what the GUI and the API change ---------------------------------------------------------
     @property
@@ -224,12 +276,14 @@ class ProcessPipeline:
     def set_content(self, content) -> None:
         """Show ``content`` from the next frame on. ``TypeError`` if it cannot be sent to
         the child (it must pickle: every content of :mod:`app.content` does)."""
-        msg = _dumps(("content", (self._content_id + 1, _portable(content))))
-        self._content = content
-        self._content_id += 1
-        self._contents = {k: v for k, v in self._contents.items() if k > self._content_id - 4}
-        self._contents[self._content_id] = content
-        self._send(msg)
+        with self._content_lock:
+            cid = self._content_id + 1
+            data = _dumps(("content", (cid, _portable(content))))
+            self._content = content
+            self._content_id = cid
+            self._contents = {k: v for k, v in self._contents.items() if k > cid - 8}
+            self._contents[cid] = content
+            self._send(("content", data))
 
     @property
     def view(self):
@@ -260,7 +314,7 @@ class ProcessPipeline:
         while not self._ready.is_set():            # frames before the child can take them are of no use
             if self._stop.wait(0.05) or (self._proc is not None and not self._proc.is_alive()):
                 return
-        while not self._stop.is_set():
+        while not self._stop.is_set() and not self._dead:
             try:
                 fs = self.source.read(0.5)
             except TimeoutError:
@@ -281,34 +335,32 @@ class ProcessPipeline:
             self._send(("frame", (fid, fs.depth_raw, float(fs.depth_unit_mm))), frame=True)
 
     def _receive_loop(self) -> None:
-        conn = self._conn
+        conn, slots = self._conn, self._slots
         while True:
             try:
                 kind, arg = conn.recv()
             except (EOFError, OSError):
-                if not self._stop.is_set():
-                    self.connected = False
-                    self.last_error = "the live pipeline's process ended unexpectedly"
+                self._gone("the live pipeline's process ended unexpectedly")
                 return
             if kind == "ready":
                 self.warper.us, self.warper.vs, self.depth_roi = arg
                 self._ready.set()
                 self._unlink()            # both processes have it mapped: nothing left behind
             elif kind == "shown":
-                self._shown(arg)
+                self._shown(arg, slots)
             elif kind == "content_used":
                 c = self._contents.get(arg)
                 if getattr(c, "_on_shown", None) is not None:
                     c.render(self.grid)   # its render tells whoever waits that it is shown now
-            elif kind == "error":         # the child could not start
-                self.last_error = arg
-                self.connected = False
+            elif kind == "error":         # the child could not go on: "stopped" follows
+                self._gone(arg)
             elif kind == "note":
                 self.last_error = arg
             elif kind == "stopped":
+                self._gone("the live pipeline's process stopped by itself")   # (said only if not asked)
                 return
 
-    def _shown(self, arg) -> None:
+    def _shown(self, arg, slots) -> None:
         slot, fid, coarse, coarse_plane, surface, stats = arg
         with self._stats_lock:
             fs, t_read = self._sent.pop(fid, (None, None))
@@ -321,7 +373,9 @@ class ProcessPipeline:
         if stats is not None:
             self._child_stats = stats
         try:
-            self.projector.show(self._slots[slot])
+            self.projector.show(slots[slot])
+        except Exception as exc:   # that frame is not shown; the next may be
+            self.last_error = f"projector: {type(exc).__name__}: {exc}"
         finally:
             self._send(("free", slot))
         t = time.perf_counter()
@@ -480,9 +534,9 @@ def _shrunk(surface, max_w):
 
 
 def _serve(conn, path: str, size, cal, freeze: bool, settings: dict) -> None:  # in the child
-    from app.threads import lower_all_but
+    from app.threads import lower_process
 
-    lower_all_but(0)   # every thread of the child (numpy's too), and all it starts, yield the CPU to the GUI
+    lower_process()   # every thread of the child (numpy's too), and all it starts, yield the CPU to the GUI
     send_lock = threading.Lock()
 
     def send(msg) -> None:
@@ -529,11 +583,19 @@ def _serve(conn, path: str, size, cal, freeze: bool, settings: dict) -> None:  #
     cv = threading.Condition()
 
     def receive() -> None:   # frames and freed slots at once; the rest in order to the main thread
+        from multiprocessing.reduction import ForkingPickler
+
         while True:
             try:
-                kind, arg = conn.recv()
+                data = conn.recv_bytes()
             except (EOFError, OSError):
                 kind, arg = "stop", None
+            else:
+                try:
+                    kind, arg = ForkingPickler.loads(data)
+                except Exception as exc:   # one message that does not unpickle: said, skipped
+                    send(("note", f"a message to the live pipeline was lost: {type(exc).__name__}: {exc}"))
+                    continue
             if kind == "frame":
                 source.put(_Depth(*arg))
             elif kind == "free":
@@ -567,6 +629,8 @@ def _serve(conn, path: str, size, cal, freeze: bool, settings: dict) -> None:  #
                 source.gone(arg)
             elif kind == "stop":
                 break
+    except Exception as exc:  # the parent is told why this process ends
+        send(("error", f"the live pipeline failed: {type(exc).__name__}: {exc}"))
     finally:
         pipe.stop()
         send(("stopped", None))

@@ -13,7 +13,8 @@ responsive.
 
 Linux only: there a nice value belongs to each thread (``setpriority`` on a
 thread id). Elsewhere (where it would change the whole process) these functions
-do nothing and return 0. Nice values are only ever raised (that needs no
+do nothing and return 0, except :func:`lower_process`, meant for a worker
+process, which lowers the whole process where the system has ``os.nice``. Nice values are only ever raised (that needs no
 privilege; lowering them again does), so a thread lowered once stays lowered.
 """
 
@@ -77,6 +78,26 @@ def lower_all_but(keep_tid: int, nice: int = WORKER_NICE) -> int:
         except OSError:    # ended meanwhile
             continue
     return n
+
+
+def lower_process(nice: int = WORKER_NICE) -> bool:
+    """For a worker process (the virtual rig's, the live pipeline's): every thread of it,
+    and all it starts later, at least nice value ``nice``. On Linux each thread
+    (:func:`lower_all_but`); elsewhere with a process-wide ``os.nice`` where there is
+    one (macOS: there a nice value is the process's, which is what is wanted here).
+    True if done."""
+    if _LINUX:
+        lower_all_but(0, nice)
+        return True
+    if hasattr(os, "nice"):
+        try:
+            now = os.nice(0)
+            if now < nice:
+                os.nice(nice - now)
+            return True
+        except OSError:
+            return False
+    return False
 
 
 def nice_of(tid: int | None = None) -> int | None:

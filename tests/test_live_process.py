@@ -152,13 +152,56 @@ def test_the_camera_going_away_blanks_or_freezes(setup):
 
 def test_a_dead_child_is_reported_and_nothing_is_left_behind(setup):
     before = set(glob.glob("/dev/shm/omnisurface-live-*"))
-    p, out = run_child(setup, GridContent(spacing_mm=50.0), 1)
+    p, out = run_child(setup, GridContent(spacing_mm=50.0), 1, on_disconnect="blank")
     assert set(glob.glob("/dev/shm/omnisurface-live-*")) == before   # unlinked once both had it mapped
     os.kill(p._proc.pid, 9)
     wait(lambda: not p.connected)
     assert "ended unexpectedly" in p.stats()["last_error"]
+    wait(lambda: not out.frames[-1].any())       # blanked, as for a camera gone
+    wait(lambda: not p._reader.is_alive())       # the camera is no longer read for nobody
+    p.set_content(GridContent(spacing_mm=20.0))  # nothing queues for a child that is gone
+    assert not p._commands and p._frame_msg is None
+    t = time.monotonic()
     p.stop()
-    assert p._proc is None
+    assert p._proc is None and time.monotonic() - t < 6
+
+
+class Failing(GridContent):
+    """A content whose rendering fails."""
+
+    def render(self, grid):
+        raise RuntimeError("this content cannot be drawn")
+
+
+def test_a_child_that_fails_says_why(setup):
+    p, out = run_child(setup, GridContent(spacing_mm=50.0), 2)
+    p.source.gone.set()                          # on a held surface, a content is drawn at once
+    wait(lambda: not p.connected)
+    p.set_content(Failing())
+    wait(lambda: "cannot be drawn" in (p.stats()["last_error"] or ""))
+    assert "failed" in p.stats()["last_error"]
+    wait(lambda: not p._proc.is_alive())
+    p.stop()
+
+
+def test_a_start_that_fails_leaves_nothing_and_can_be_retried(setup):
+    rig, cal, fs = setup
+    before = set(glob.glob("/dev/shm/omnisurface-live-*"))
+
+    class Local(GridContent):      # cannot travel to the child
+        pass
+
+    out = Keep(rig.projector.size)
+    p = ProcessPipeline(Replay(fs), out, cal, Local(spacing_mm=50.0))
+    with pytest.raises(RuntimeError, match="could not start"):
+        p.start()
+    assert p._proc is None and p._conn is None
+    assert set(glob.glob("/dev/shm/omnisurface-live-*")) == before
+    p._content = GridContent(spacing_mm=50.0)
+    p.start()
+    assert p.wait_ready(120)
+    wait(lambda: len(out.frames) >= 1)
+    p.stop()
 
 
 def test_bad_arguments_are_refused_here(setup):

@@ -83,3 +83,37 @@ def test_nothing_happens_where_nice_values_are_per_process(monkeypatch):
     assert threads.lower_thread() is False
     assert threads.lower_all_but(threading.get_native_id()) == 0
     assert threads.nice_of() is None and not threads.supported()
+
+
+def test_a_worker_process_lowers_itself_where_nice_is_per_process(monkeypatch):
+    calls = []
+    monkeypatch.setattr(threads, "_LINUX", False)
+    monkeypatch.setattr(threads.os, "nice", lambda inc: calls.append(inc) or 3 + inc, raising=False)
+    assert threads.lower_process() is True
+    assert calls == [0, threads.WORKER_NICE - 3]    # asked where it is (3), then raised to 10
+
+
+@linux_only
+def test_a_worker_process_lowers_every_thread_on_linux():
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    proc = ctx.Process(target=_lowered_child, args=(q,))
+    proc.start()
+    nices = q.get(timeout=60)
+    proc.join(10)
+    assert nices and all(n >= threads.WORKER_NICE for n in nices), nices
+
+
+def _lowered_child(q):
+    import os as _os
+
+    started = threading.Event()
+    t = threading.Thread(target=started.wait, daemon=True)   # a thread from before
+    t.start()
+    threads.lower_process()
+    after = threading.Thread(target=started.wait, daemon=True)   # and one from after
+    after.start()
+    q.put([_os.getpriority(_os.PRIO_PROCESS, int(tid)) for tid in _os.listdir("/proc/self/task")])
+    started.set()

@@ -19,9 +19,9 @@ import numpy as np
 
 
 def _serve(conn, surface_spec: str, scale: float, seed: int) -> None:  # in the child
-    from app.threads import lower_all_but
+    from app.threads import lower_process
 
-    lower_all_but(0)  # every thread of the rig's process (numpy's too), and all it starts, yield the CPU to the GUI
+    lower_process()  # every thread of the rig's process (numpy's too), and all it starts, yield the CPU to the GUI
     try:
         rig = _build(surface_spec, scale, seed)
     except Exception as exc:  # reported to the parent as text
