@@ -423,17 +423,18 @@ class LivePage(QWidget):
         kind, extra = (ProcessPipeline, {"surface_max_w": DEPTH_VIEW_MAX_W}) if self.pipeline_in_child else (
             LivePipeline, {})
         try:
-            self.pipeline = kind(self.controller.device.source, self.output, self.session.calibration, self.content,
-                                 method=self.method.currentText(), view=self.view_model(),
-                                 freeze_surface=self.freeze.isChecked(), **extra)
+            pipe = kind(self.controller.device.source, self.output, self.session.calibration, self.content,
+                        method=self.method.currentText(), view=self.view_model(),
+                        freeze_surface=self.freeze.isChecked(), **extra)
+            warper, grid = pipe.warper, pipe.grid
+            # the map that made each frame travels with it (read on the show thread, inside show)
+            self.output.tag = lambda: (pipe.shown_coarse, warper.us, warper.vs, grid)
+            pipe.start()   # (the pipeline's process: RuntimeError, with nothing left behind, if it cannot)
         except (ValueError, RuntimeError) as exc:
             self.controller.resume_preview()
             self.note.setText(f"cannot start live: {exc}")
             return False
-        pipe, warper, grid = self.pipeline, self.pipeline.warper, self.pipeline.grid
-        # the map that made each frame travels with it (read on the show thread, inside show)
-        self.output.tag = lambda: (pipe.shown_coarse, warper.us, warper.vs, grid)
-        self.pipeline.start()
+        self.pipeline = pipe
         self._start_feeder(self.pipeline)
         favour_gui_thread()   # the pipeline's and the views' threads yield the CPU to the GUI thread
         if self.content_router is not None:

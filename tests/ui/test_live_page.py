@@ -300,6 +300,22 @@ def test_the_camera_going_away_is_said_and_the_last_image_stays(qtbot, win, monk
     page.stop()
 
 
+def test_a_pipeline_process_that_cannot_start_is_said_and_the_preview_resumes(qtbot, win, monkeypatch):
+    import app.live_process as lp
+
+    def no_room(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(lp.os, "posix_fallocate", no_room, raising=False)
+    page = win.live_page
+    assert not page.start()
+    assert "cannot start live" in page.note.text() and "No space left" in page.note.text()
+    assert page.pipeline is None and win.controller.pump is not None     # the preview reads the camera again
+    monkeypatch.undo()
+    start(qtbot, page, frames=2)                                           # and Live starts once it can
+    page.stop()
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice values are Linux's")
 @pytest.mark.parametrize("in_child", [True, False], ids=["pipeline-process", "pipeline-threads"])
 def test_live_threads_yield_the_cpu_to_the_gui_thread(qtbot, win, in_child):
