@@ -26,7 +26,7 @@ How the frames travel:
 
 The child is started with ``spawn`` (never a fork of a process with a GUI). It
 starts in the background: :meth:`start` returns at once, frames follow once the
-child has imported its modules and built its warp (1-2 s). If the child fails,
+child has imported its modules and built its warp (about 0.7 s on 2 cores). If the child fails,
 ``stats()["last_error"]`` says why and ``connected`` turns False. No Qt here.
 """
 

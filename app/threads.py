@@ -14,8 +14,9 @@ responsive.
 Linux only: there a nice value belongs to each thread (``setpriority`` on a
 thread id). Elsewhere (where it would change the whole process) these functions
 do nothing and return 0, except :func:`lower_process`, meant for a worker
-process, which lowers the whole process where the system has ``os.nice``. Nice values are only ever raised (that needs no
-privilege; lowering them again does), so a thread lowered once stays lowered.
+process, which lowers the whole process where the system has ``os.nice``. Nice
+values are only ever raised (that needs no privilege; lowering them again does),
+so a thread lowered once stays lowered.
 """
 
 from __future__ import annotations
@@ -42,42 +43,38 @@ def lower_thread(tid: int | None = None, nice: int = WORKER_NICE) -> bool:
     True if it has it now; False where it is gone or not supported."""
     if not _LINUX:
         return False
-    tid = threading.get_native_id() if tid is None else int(tid)
+    return _lower(threading.get_native_id() if tid is None else int(tid), nice) is not None
+
+
+def _lower(tid: int, nice: int, keep=()) -> bool | None:
+    """Thread ``tid`` to at least ``nice`` unless its name starts with one of ``keep``:
+    True if lowered now, False if it already was (or is kept), None if it is gone."""
     try:
-        if os.getpriority(os.PRIO_PROCESS, tid) < nice:
-            os.setpriority(os.PRIO_PROCESS, tid, nice)
+        if os.getpriority(os.PRIO_PROCESS, tid) >= nice:
+            return False
+        if keep:
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                if f.read().strip().startswith(keep):
+                    return False
+        os.setpriority(os.PRIO_PROCESS, tid, nice)
         return True
     except OSError:        # the thread ended meanwhile, or no such thread
-        return False
+        return None
 
 
 def lower_all_but(keep_tid: int, nice: int = WORKER_NICE) -> int:
     """Give every thread of this process except ``keep_tid`` (and the window
     system's, :data:`KEEP`) at least nice value ``nice`` (``keep_tid=0``: every
-    thread, the caller's too); returns how many threads were lowered now. Cheap (a few microseconds per thread): call it again after
-    threads were started, or now and then."""
+    thread, the caller's too); returns how many threads were lowered now. Cheap (a
+    few microseconds per thread): call it again after threads were started, or now
+    and then."""
     if not _LINUX:
         return 0
-    n = 0
     try:
-        tids = os.listdir("/proc/self/task")
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
     except OSError:
         return 0
-    for name in tids:
-        tid = int(name)
-        if tid == keep_tid:
-            continue
-        try:
-            if os.getpriority(os.PRIO_PROCESS, tid) >= nice:
-                continue
-            with open(f"/proc/self/task/{tid}/comm") as f:
-                if f.read().strip().startswith(KEEP):
-                    continue
-            os.setpriority(os.PRIO_PROCESS, tid, nice)
-            n += 1
-        except OSError:    # ended meanwhile
-            continue
-    return n
+    return sum(bool(_lower(tid, nice, KEEP)) for tid in tids if tid != keep_tid)
 
 
 def lower_process(nice: int = WORKER_NICE) -> bool:

@@ -82,7 +82,8 @@ def test_frames_equal_the_pipeline_run_here(setup):
     for a, b in zip(out.frames[:4], here.frames):
         assert np.array_equal(a, b)
     assert here.frames[0].any()                          # a grid, not black
-    assert np.array_equal(p2.shown_coarse, p1.shown_coarse) or len(out.frames) > 4
+    # the warp map of the frame shown last: the in-process one's, up to the filter still settling
+    np.testing.assert_allclose(p2.shown_coarse, p1.shown_coarse, atol=0.01)
     assert p2.warper.us is not None and np.array_equal(p2.warper.us, p1.warper.us)
     assert p2.depth_roi == tuple(p1.depth_roi)
     s = p2.stats()
