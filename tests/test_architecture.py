@@ -54,7 +54,7 @@ def test_pyrealsense2_loads_with_libusb_from_the_wheel():
 
 
 def test_core_loads_without_qt_at_run_time():
-    code = ("import sys, app, app.cli, app.sim, app.devices, app.devices.realsense, calibration, "
+    code = ("import sys, app, app.cli.main, app.sim, app.devices, app.devices.realsense, calibration, "
             "calibration.models, calibration.boards; "
             "bad = [m for m in sys.modules if m.split('.')[0] in %r or m == 'pyrealsense2']; "
             "print(bad); sys.exit(1 if bad else 0)" % (QT,))

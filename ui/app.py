@@ -10,7 +10,7 @@ from PySide6.QtWidgets import QApplication
 
 from app.session import DeviceChoice, Session
 from calibration.calfile import CalibrationFileError, load_calibration
-from ui.devices import list_realsense
+from app.rigs.choice import list_realsense
 from ui.main_window import MainWindow, device_from_settings
 
 
@@ -84,7 +84,7 @@ def run_gui(opts) -> int:
     except (ValueError, CalibrationFileError) as exc:
         return _fail(str(exc))
     if not getattr(opts, "no_api", True):
-        from app.cli_serve import auth_settings
+        from app.cli.serve import auth_settings
         try:
             token, line = auth_settings(opts.api_host, opts.allow_remote, opts.api_auth, opts.token_file)
         except (ValueError, PermissionError) as exc:

@@ -12,7 +12,7 @@ from PySide6.QtGui import QGuiApplication
 
 from app.session import DeviceChoice, Session, StepStatus
 from app.viz import grid_pattern
-from ui.devices import OpenDevice, open_device
+from app.rigs.choice import OpenDevice, open_device
 from ui.projector_window import ProjectorWindow
 from ui.workers import FramePump, Worker, favour_gui_thread
 

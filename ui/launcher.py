@@ -1,7 +1,7 @@
 """The ``omnisurface`` console script.
 
 With a subcommand (``sim render``, ``--version``, ...) it hands over to the
-headless command line :func:`app.cli.main` and never imports Qt, so those
+headless command line :func:`app.cli.main.main` and never imports Qt, so those
 commands work on machines without a display or Qt libraries. Without one it
 starts the operator GUI (Qt is imported only then).
 """
@@ -13,7 +13,7 @@ import sys
 
 
 def _subcommands() -> set[str]:
-    from app.cli import build_parser
+    from app.cli.main import build_parser
 
     parser = build_parser()
     for action in parser._actions:  # the sub-parser action lists the subcommands
@@ -55,7 +55,7 @@ def build_gui_parser() -> argparse.ArgumentParser:
 def serve_gui_argv(argv: list[str]) -> list[str]:
     """``omnisurface serve ... --projector-screen X``: the GUI's options for the same job
     (Live on that screen with the calibration, and the API as asked)."""
-    from app.cli_serve import add_serve_args
+    from app.cli.serve import add_serve_args
 
     sp = argparse.ArgumentParser(prog="omnisurface serve")
     add_serve_args(sp)
@@ -74,19 +74,19 @@ def serve_gui_argv(argv: list[str]) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    # app.cli's grammar: the subcommand comes first (``omnisurface sim render ...``); a
+    # app.cli.main's grammar: the subcommand comes first (``omnisurface sim render ...``); a
     # word after a GUI option is that option's value (``--rig sim``)
     if argv and argv[0] == "serve" and any(a == "--projector-screen" or a.startswith("--projector-screen=")
                                            for a in argv):
         argv = serve_gui_argv(argv[1:])      # a real projector is a screen: the GUI's Live with the API
     elif (argv and argv[0] in _subcommands()) or argv == ["--version"]:
-        from app.cli import main as cli_main
+        from app.cli.main import main as cli_main
 
         return cli_main(argv)
     parser = build_gui_parser()
     opts = parser.parse_args(argv)
     if opts.version:
-        from app.cli import main as cli_main
+        from app.cli.main import main as cli_main
 
         return cli_main(["--version"])
     if opts.sim_scale <= 0 or opts.sim_scale > 1:

@@ -14,7 +14,7 @@ from PySide6.QtWidgets import (QFileDialog, QHBoxLayout, QLabel, QListWidget, QL
 from app.session import STEPS, DeviceChoice, Event, Session, StepStatus
 from calibration.calfile import CalibrationFileError, load_calibration, save_calibration
 from ui.controller import DeviceController
-from ui.devices_page import DevicesPage
+from ui.pages.devices import DevicesPage
 from ui.workers import GuiFirst
 
 STATE_MARK = {"todo": "", "active": "...", "ok": "OK", "failed": "needs work", "unavailable": "not yet available"}
@@ -22,10 +22,10 @@ STATE_COLOUR = {"todo": "#888888", "active": "#d0a020", "ok": "#30a040", "failed
 
 #: what each later step needs from the core, and what it will do (shown until it lands)
 PENDING = {
-    "camera": (["calibration.camera", "calibration.detect", "app.capture"], "Camera calibration: live colour view with the detected board corners, "
+    "camera": (["calibration.camera", "calibration.detect", "app.calibrate.capture"], "Camera calibration: live colour view with the detected board corners, "
                "capture (button or automatic when the board is still and the pose is new), a coverage map, "
                "per-view errors, Calibrate, or the RealSense factory intrinsics."),
-    "projector": (["calibration.procam", "calibration.graycode", "app.capture"],
+    "projector": (["calibration.procam", "calibration.graycode", "app.calibrate.capture"],
                   "Projector calibration: Gray code per board pose on the projector window (exposure locked), "
                   "the decoded projector-coordinate map, the corners found, camera/projector/stereo RMS."),
     "area": (["app.surface.area"], "Projection area: project white, detect the footprint, fit the plane, pick the "
@@ -85,11 +85,13 @@ class MainWindow(QMainWindow):
         self.stack = QStackedWidget()
         self.devices_page = DevicesPage(self.session, self.controller)
         self.devices_page.status_message.connect(lambda m: self.statusBar().showMessage(m, 10000))
-        from ui.live_page import LivePage
+        from ui.pages.live import LivePage
 
         self.live_page = LivePage(self.session, self.controller)
         self.live_page.status_message.connect(lambda m: self.statusBar().showMessage(m, 10000))
-        from ui.calibration_pages import CameraCalibrationPage, ProjectionAreaPage, ProjectorCalibrationPage
+        from ui.pages.area import ProjectionAreaPage
+        from ui.pages.camera import CameraCalibrationPage
+        from ui.pages.projector import ProjectorCalibrationPage
 
         self.camera_page = CameraCalibrationPage(self.session, self.controller)
         self.projector_page = ProjectorCalibrationPage(self.session, self.controller, self.camera_page)
@@ -415,7 +417,7 @@ class MainWindow(QMainWindow):
                   rate_per_s: float = 50.0) -> str | None:
         """Serve the robot API (docs/robot-api.md) over the Live page; the URL, or None
         when it cannot listen (the status bar says why; the GUI goes on without it)."""
-        from ui.api_bridge import ApiBridge
+        from app.api.bridge import ApiBridge
 
         bridge = ApiBridge(self.live_page, self.controller, token=token, rate_per_s=rate_per_s)
         try:

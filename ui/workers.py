@@ -16,19 +16,13 @@ import inspect
 import os
 import threading
 import time
-from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
 from PySide6.QtCore import QObject, QRunnable, QThread, QThreadPool, QTimer, Signal
 
+from app.system.progress import Progress
 
-@dataclass(frozen=True)
-class Progress:
-    """What a generator yields to report progress: ``fraction`` in [0, 1] and a message."""
-
-    fraction: float
-    message: str = ""
 
 
 class WorkerSignals(QObject):
@@ -196,9 +190,9 @@ class FramePump(QThread):
 
 def favour_gui_thread() -> int:
     """Call on the GUI thread: every other thread of this process gets the workers'
-    lower priority (:func:`app.threads.lower_all_but`), so the GUI thread never waits
+    lower priority (:func:`app.system.threads.lower_all_but`), so the GUI thread never waits
     behind them for a CPU. Returns how many threads were lowered now."""
-    from app.threads import lower_all_but
+    from app.system.threads import lower_all_but
 
     return lower_all_but(threading.get_native_id())
 
@@ -227,7 +221,7 @@ class LagProbe(QObject):
     was busy beyond the interval (a stall), ``lags_ms`` every tick's lateness, and
     ``stalls`` each tick later than 2 ms as ``(t0, t1, lag_ms)`` in
     ``time.monotonic()``, so that the machine's own pauses can be taken out
-    (:meth:`worst_unexplained_ms`, :mod:`app.host_pauses`).
+    (:meth:`worst_unexplained_ms`, :mod:`app.system.host_pauses`).
 
     Where the kernel keeps scheduler statistics per thread (Linux,
     ``/proc/thread-self/schedstat``), ``stall_sched`` holds, for each stall, how the
@@ -305,10 +299,10 @@ class LagProbe(QObject):
         return float(np.percentile(self.lags_ms, q)) if self.lags_ms else 0.0
 
     def worst_unexplained_ms(self, pauses, strict: bool = False) -> float:
-        """The worst stall once the machine's pauses (:class:`app.host_pauses.HostPauseWatch`'s
+        """The worst stall once the machine's pauses (:class:`app.system.host_pauses.HostPauseWatch`'s
         ``pauses``, watched over the same time) are taken out of each (``strict``: see
-        :func:`app.host_pauses.unexplained_ms`)."""
-        from app.host_pauses import unexplained_ms
+        :func:`app.system.host_pauses.unexplained_ms`)."""
+        from app.system.host_pauses import unexplained_ms
 
         return max((unexplained_ms(s, pauses, strict) for s in self.stalls), default=0.0)
 
@@ -318,7 +312,7 @@ class LagProbe(QObject):
         (it ran), ``runq_ms`` (ready, waiting for a CPU) and ``asleep_ms`` (the rest:
         the event loop's wait, or blocked on a lock or the GIL); None where the
         kernel gives no per-thread statistics."""
-        from app.host_pauses import unexplained_ms
+        from app.system.host_pauses import unexplained_ms
 
         rows = []
         for (t0, t1, lag), sc in zip(self.stalls, self.stall_sched):

@@ -131,7 +131,7 @@ class SurfaceShiftWatch:
 
 
 class ProjectionTarget:
-    """What the service drives: a :class:`app.live.LivePipeline` whose projector output
+    """What the service drives: a :class:`app.live.pipeline.LivePipeline` whose projector output
     is a :class:`GatedOutput`. The GUI subclasses it for its own pipeline life cycle.
 
     Attributes:
@@ -775,7 +775,7 @@ def rig_target(surface: str = "wavy", scale: float = 1.0, seed: int = 0):
     ``(rig, area, target)``; ``target.pipeline`` is the pipeline. For tests, the
     benchmark and the docs' pictures."""
     from app.content import SymbolScene
-    from app.live import LivePipeline
+    from app.live.pipeline import LivePipeline
     from app.sim import RigConfig, VirtualRig
     from app.surface.area import detect_projection_area
 

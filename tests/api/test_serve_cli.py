@@ -28,7 +28,7 @@ def calib_file(tmp_path_factory):
 
 
 def serve(args, env=None):
-    return subprocess.Popen([sys.executable, "-m", "app.cli", "serve", *args], stdout=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, "-m", "app.cli.main", "serve", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, cwd=REPO, env={**os.environ, **(env or {})})
 
 
@@ -88,5 +88,5 @@ def test_a_token_file_others_can_read_is_refused(calib_file, tmp_path):
 
 
 def test_api_schema_command_prints_the_document():
-    r = subprocess.run([sys.executable, "-m", "app.cli", "api-schema"], capture_output=True, text=True, cwd=REPO)
+    r = subprocess.run([sys.executable, "-m", "app.cli.main", "api-schema"], capture_output=True, text=True, cwd=REPO)
     assert r.returncode == 0 and json.loads(r.stdout)["openapi"] == "3.1.0"

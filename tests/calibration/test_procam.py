@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from app.sim import RigConfig, VirtualRig, builtin
-from app.sim_calibrate import compare_to_truth, simulate_calibration
+from app.calibrate.simulated import compare_to_truth, simulate_calibration
 from calibration.calfile import load_calibration, save_calibration
 from calibration.errors import CalibrationError
 from calibration.procam import ProcamPose, calibrate_procam, projector_from_depth
@@ -91,7 +91,7 @@ def test_board_free_route_refuses_a_plane_but_solves_the_pose_with_locked_intrin
 
 
 def _omni(*args):
-    return subprocess.run([sys.executable, "-m", "app.cli", *args], cwd=REPO, capture_output=True, text=True)
+    return subprocess.run([sys.executable, "-m", "app.cli.main", *args], cwd=REPO, capture_output=True, text=True)
 
 
 def test_cli_calibrate_camera_json(shared_data, tmp_path):

@@ -6,9 +6,9 @@ import sys
 
 import pytest
 
-from app.cli import main
+from app.cli.main import main
 from app.devices import FrameSource, ProjectorOutput
-from app.devices.open import RigSpec, calibration_device_warning, open_rig
+from app.rigs.open import RigSpec, calibration_device_warning, open_rig
 from app.devices.realsense import RealSenseUnavailable
 from app.devices.realsense.source import NoDevice, list_devices
 from app.devices.base import DeviceIdentity

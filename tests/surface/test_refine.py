@@ -193,7 +193,7 @@ def test_coarse_surface_is_sampled_at_block_centres():
 def test_bench_refine_command(tmp_path, capsys):
     import json
 
-    from app.cli import main
+    from app.cli.main import main
 
     args = ["bench-refine", "--surfaces", "plane", "--scale", "0.25", "--frames", "2", "--no-librealsense"]
     # a data folder without the ClearGrasp files: a clear error, no traceback
@@ -202,7 +202,7 @@ def test_bench_refine_command(tmp_path, capsys):
     assert main(args + ["--json", "--data", str(tmp_path / "absent")]) == 2
     assert main(["bench-refine", "--surfaces", "sphere"]) == 2
     assert "unknown surface" in capsys.readouterr().err
-    from app.cli_refine import bench_rig
+    from app.cli.refine import bench_rig
 
     res = bench_rig(("plane",), n=2, scale=0.25, with_librealsense=False)
     r = res["plane"]

@@ -1,4 +1,4 @@
-"""The robot API inside the GUI (ui/api_bridge.py) on the quarter-resolution rig: it
+"""The robot API inside the GUI (app/api/bridge.py) on the quarter-resolution rig: it
 refuses changes until Live runs, draws the robot's symbols over the operator's
 content (which the operator can still change), blanks the Live output, reports a
 lost projector screen, and stops with the window."""

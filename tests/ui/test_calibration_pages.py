@@ -12,7 +12,7 @@ from app.session import StepStatus
 from calibration.boards import BoardSpec
 from calibration.camera import calibrate_camera
 from calibration.detect import Detection, board_object_points
-from ui.calibration_pages import AUTO_STILL_FRAMES, camera_advice, project_points
+from calibration.quality import AUTO_STILL_FRAMES, camera_advice, project_points
 
 SCALE = 0.25
 SPEC = BoardSpec.parse("chess:9x6:18")

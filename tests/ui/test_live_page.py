@@ -18,8 +18,8 @@ from PySide6.QtTest import QTest
 from app.content import GridContent, ImageContent, Symbol, SymbolScene
 from app.warp import Perspective
 from app.warp.geometry import invert_T, transform
-from ui.devices_page import DEPTH_RANGE_MM
-from ui.live_page import DOTS_SPACING_MM, DotsGrid
+from ui.pages.devices import DEPTH_RANGE_MM
+from app.content.dots import DOTS_SPACING_MM, DotsGrid
 
 
 
@@ -301,7 +301,7 @@ def test_the_camera_going_away_is_said_and_the_last_image_stays(qtbot, win, monk
 
 
 def test_a_pipeline_process_that_cannot_start_is_said_and_the_preview_resumes(qtbot, win, monkeypatch):
-    import app.live_process as lp
+    import app.live.process as lp
 
     def no_room(*a, **k):
         raise OSError(28, "No space left on device")
@@ -322,7 +322,7 @@ def test_live_threads_yield_the_cpu_to_the_gui_thread(qtbot, win, in_child):
     """While Live runs, every thread of the pipeline (in its child process, or here), the
     views' thread, and the virtual rig's process have the workers' lower priority; the
     GUI thread keeps its own, so it never waits behind them for a CPU."""
-    from app import threads
+    from app.system import threads
 
     gui_nice = threads.nice_of()
     page = win.live_page
@@ -347,10 +347,10 @@ def test_gui_thread_stalls_while_live_runs(qtbot, win):
     runs. On a shared virtual machine the whole process is sometimes not run for
     50-100 ms (a plain Qt loop with nothing to do sees that), so the stalls are
     measured with the machine's own pauses watched beside them (a real-time watcher
-    per CPU, app.host_pauses) and the part of each stall no pause explains is what
-    must stay under 50 ms. Figures are printed (-s); ``python -m ui.lagbench --live``
+    per CPU, app.system.host_pauses) and the part of each stall no pause explains is what
+    must stay under 50 ms. Figures are printed (-s); ``python -m tools.lagbench --live``
     measures at full resolution and at a sensor's frame rate."""
-    from app.host_pauses import HostPauseWatch
+    from app.system.host_pauses import HostPauseWatch
     from ui.workers import LagProbe
 
     page = win.live_page

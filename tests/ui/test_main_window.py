@@ -17,7 +17,7 @@ from PySide6.QtWidgets import QApplication
 from app.session import STEPS, DeviceChoice, StepStatus
 from calibration.calfile import load_calibration
 from ui.app import build_window
-from ui.devices_page import DEPTH_RANGE_MM
+from ui.pages.devices import DEPTH_RANGE_MM
 from ui.workers import LagProbe
 
 REPO = Path(__file__).resolve().parents[2]
@@ -226,7 +226,7 @@ def test_projector_screen_list_and_default_on_two_screens(tmp_path):
 def test_gui_thread_stalls_while_the_live_preview_runs(qtbot, win):
     """The timer-lag probe on the GUI thread, first idle (the host's own scheduling noise),
     then with the live preview running on the virtual rig. Figures are printed (-s);
-    ``python -m ui.lagbench`` gives medians over repeated runs.
+    ``python -m tools.lagbench`` gives medians over repeated runs.
 
     The issue's target is a worst stall under 50 ms. On a shared 2-core host the idle
     baseline alone can exceed that, so the test asserts what the code controls: the

@@ -1,5 +1,5 @@
 """``omnisurface serve --projector-screen X`` becomes the GUI's Live with the API; without a
-screen it stays headless (app.cli)."""
+screen it stays headless (app.cli.main)."""
 
 from ui import launcher
 
@@ -18,8 +18,8 @@ def test_serve_with_a_projector_screen_runs_the_gui_live_with_the_api(monkeypatc
 
 def test_serve_without_a_screen_stays_headless(monkeypatch):
     seen = {}
-    import app.cli
+    import app.cli.main
 
-    monkeypatch.setattr(app.cli, "main", lambda argv: seen.setdefault("argv", argv) and 0)
+    monkeypatch.setattr(app.cli.main, "main", lambda argv: seen.setdefault("argv", argv) and 0)
     launcher.main(["serve", "--calib", "cal.json"])
     assert seen["argv"] == ["serve", "--calib", "cal.json"]

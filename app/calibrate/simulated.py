@@ -1,0 +1,191 @@
+"""The whole calibration flow on the virtual rig, as an operator would run it on
+real hardware: board poses, Gray code captured through the seams, decoding,
+corner correspondences, camera + projector solve, a calibration file.
+
+``simulate_calibration`` is a generator-friendly function: pass ``on_progress``
+to follow it. ``compare_to_truth`` measures the result against the rig.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from app import __version__
+from app.calibrate.capture import capture_sequence, run
+from app.system.progress import Progress
+from app.sim import RigConfig, VirtualRig, load_surface
+from app.sim.geometry import make_T, rot_xyz_deg
+from calibration.boards import BoardSpec
+from calibration.calfile import Calibration
+from calibration.camera import calibrate_camera
+from calibration.detect import Detection, detect_board
+from calibration.graycode import GrayCodeLayout, corners_to_projector, decode, patterns
+from calibration.procam import ProcamPose, calibrate_procam
+
+DEFAULT_BOARD = "chess:9x6:18"
+
+
+def board_poses(rig: VirtualRig, spec: BoardSpec, n: int, seed: int = 0, max_tries: int = 4000,
+                in_projector: bool = True) -> list[np.ndarray]:
+    """``n`` board poses (``T_world_board``) over the surface, tilted 15-35 degrees in
+    directions spread around the circle, fully seen by the camera and clear of the
+    surface; inside the projector's footprint (``in_projector``), or anywhere in the
+    camera's view (for camera-only views, which should cover the whole image)."""
+    rng = np.random.default_rng(seed)
+    from app.sim.board import SimBoard
+
+    cfg = rig.config
+    sq = spec.square_mm
+    centre = np.array([(spec.cols - 1) / 2 * sq, (spec.rows - 1) / 2 * sq, 0.0])
+    poses = []
+    for k in range(max_tries):
+        if len(poses) == n:
+            break
+        direction = 2 * np.pi * (len(poses) + rng.uniform(-0.3, 0.3)) / n
+        tilt = rng.uniform(15, 35)
+        R = (rot_xyz_deg(0, 0, np.degrees(direction)) @ rot_xyz_deg(tilt, 0, 0) @ rot_xyz_deg(0, 0, -np.degrees(direction))
+             @ rot_xyz_deg(180, 0, rng.uniform(-25, 25)))
+        spread = (70, 40) if in_projector else (230, 130)
+        c = np.array([rng.uniform(-spread[0], spread[0]) + (0 if in_projector else -70),
+                      rng.uniform(-spread[1], spread[1]) + (0 if in_projector else -40), 0.0])
+        # above the highest point of the surface under the board (a corner rises towards the devices)
+        radius = 0.5 * np.hypot((spec.cols + 2) * sq, (spec.rows + 2) * sq)
+        gx, gy = np.meshgrid(np.linspace(-radius, radius, 9), np.linspace(-radius, radius, 9))
+        h_under = float(np.max(rig.surface.h(c[0] + gx, c[1] + gy)))
+        c[2] = h_under + rng.uniform(40, 140)
+        T = make_T(R, c - R @ centre)
+        board = SimBoard(spec, T)
+        outline = np.array([[x, y, 0.0] for x in board.xlim for y in board.ylim])
+        ow = outline @ T[:3, :3].T + T[:3, 3]
+        if np.any(ow[:, 2] - rig.surface.h(ow[:, 0], ow[:, 1]) < 8.0):
+            continue
+        corners = board.corners_world()
+        ok = True
+        devices = [(cfg.color, cfg.T_world_color, 15)] + ([(cfg.projector, cfg.T_world_proj, 30)] if in_projector else [])
+        for dev, T_world_dev, margin in devices:
+            Tinv = np.linalg.inv(T_world_dev)
+            u, v, front = dev.project(np.vstack([corners, ow]) @ Tinv[:3, :3].T + Tinv[:3, 3])
+            w, h = dev.size
+            if not (front.all() and u.min() > margin and v.min() > margin and u.max() < w - margin
+                    and v.max() < h - margin):
+                ok = False
+        if ok:
+            poses.append(T)
+    if len(poses) < n:
+        raise RuntimeError(f"could only place {len(poses)} of {n} board poses in view of camera and projector")
+    return poses
+
+
+def procam_pose(name: str, det: Detection, dec, spec: BoardSpec) -> ProcamPose:
+    """One board pose's correspondences: the detected corners and their projector
+    coordinates (local homographies over the decoded Gray code, a window of about
+    0.6 board squares), with the decode and homography figures in ``info``."""
+    spacing = np.median(np.linalg.norm(np.diff(det.image_px.reshape(spec.rows, spec.cols, 2), axis=1), axis=2))
+    hw = max(6, int(round(0.6 * spacing)))
+    cp = corners_to_projector(dec, det.image_px, half_window=hw, min_points=max(20, hw * hw // 4))
+    keep = cp.kept
+    return ProcamPose(name, det.object_mm[keep], det.image_px[keep], cp.proj_px[keep], info={
+        "corners_found": int(len(keep)), "corners_dropped": int((~keep).sum()),
+        "homography_residual_px_median": float(np.nanmedian(cp.residual_px)) if keep.any() else None,
+        "decode_valid_of_lit": round(dec.report["valid_of_lit"], 4),
+        "resolved_bits": dec.report["resolved_bits"]})
+
+
+def simulate_calibration(surface="plane", poses: int = 12, seed: int = 0, scale: float = 1.0,
+                         board: str = DEFAULT_BOARD, config: RigConfig | None = None, on_progress=None,
+                         rig: VirtualRig | None = None, camera_views: int = 12) -> tuple[Calibration, VirtualRig]:
+    """Calibrate the virtual rig from rendered board images and Gray code, like a
+    real calibration (the estimated models never see the rig's truth): first
+    ``camera_views`` board views spread over the whole camera image under room
+    light (the camera step), then ``poses`` board poses in the projection area,
+    each with the full Gray code sequence (the projector step; their white
+    frames also join the camera calibration).
+
+    Returns the calibration and the rig (for comparison with its truth).
+    """
+    t_start = time.perf_counter()
+    if rig is None:
+        cfg = config or RigConfig(seed=seed)
+        if scale != 1.0:
+            cfg = cfg.scaled(scale)
+        rig = VirtualRig(load_surface(surface) if isinstance(surface, str) else surface, cfg)
+    spec = BoardSpec.parse(board)
+    if board == DEFAULT_BOARD:
+        # a smaller print where the surface leaves little room (a room corner rises towards
+        # the devices, so the board is held closer and the projector lights less of it)
+        for scale_sq in (1.0, 0.75, 0.6):
+            spec = BoardSpec(spec.kind, spec.cols, spec.rows, round(18.0 * scale_sq, 1))
+            try:
+                board_poses(rig, spec, poses, seed=seed)
+                break
+            except RuntimeError:
+                continue
+    cam_size, prj_size = rig.camera.color_model.size, rig.projector.size
+    layout = GrayCodeLayout(prj_size)
+    seq = patterns(prj_size)
+    Ts = board_poses(rig, spec, poses, seed=seed)
+    views: list[Detection] = []
+    rig.projector.blank()
+    for k, T in enumerate(board_poses(rig, spec, camera_views, seed=seed + 1000, in_projector=False)):
+        rig.place_board(spec, T)
+        det = detect_board(rig.camera.read().color, spec, name=f"camera view {k:02d}")
+        if det is not None:
+            views.append(det)
+        if on_progress:
+            on_progress(Progress.count(k + 1, camera_views, f"camera view {k + 1}/{camera_views}"))
+    observations: list[tuple[str, Detection, object]] = []
+    decode_s = []
+    settle = rig.config.projector_latency_frames
+    for k, T in enumerate(Ts):
+        name = f"pose {k:02d}"
+        rig.place_board(spec, T)
+        frames = run(capture_sequence(rig.camera, rig.projector, seq, settle_frames=settle, label=f"{name} pattern"),
+                     lambda p, k=k: on_progress and on_progress(Progress.count(k * len(seq) + p.done, len(Ts) * len(seq),
+                                                                          p.message)))
+        det = detect_board(frames[-2], spec, name=name)   # the white frame
+        if det is None:
+            continue
+        t0 = time.perf_counter()
+        dec = decode(frames, layout)
+        decode_s.append(time.perf_counter() - t0)
+        views.append(det)
+        observations.append((name, det, dec))
+    rig.set_board(None)
+    rig.projector.blank()
+    cam = calibrate_camera(views, cam_size, name="color")
+    procam_poses = [procam_pose(name, det, dec, spec) for name, det, dec in observations]
+    pc = calibrate_procam(procam_poses, cam_size, prj_size, camera=cam.model)
+    src = rig.camera
+    calib = Calibration(
+        camera=cam.model, projector=pc.projector, T_proj_color=pc.T_proj_color, depth=src.depth_model,
+        T_color_depth=src.T_color_depth.copy(), depth_unit_mm=src.depth_unit_mm, device=src.identity.to_json(),
+        reports={"camera": cam.report(), "procam": pc.report(),
+                 "timing_s": {"total": round(time.perf_counter() - t_start, 1),
+                              "decode_median": round(float(np.median(decode_s)), 3) if decode_s else None}},
+        observations={"board": str(spec), "camera_size": list(cam_size), "projector_size": list(prj_size),
+                      "camera_views": [{"name": v.name, "image_px": v.image_px.tolist(), "ids": v.ids.tolist()}
+                                       for v in views],
+                      "procam_poses": [p.to_json() for p in procam_poses],
+                      "source": {"kind": "virtual rig", "surface": rig.surface.name, "seed": rig.config.seed}},
+        app_version=__version__)
+    return calib, rig
+
+
+def _rot_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+
+
+def compare_to_truth(cal: Calibration, rig: VirtualRig) -> dict:
+    """Errors of an estimated calibration against the rig's true models."""
+    cfg = rig.config
+    out = {}
+    for key, est, true in (("camera", cal.camera, cfg.color), ("projector", cal.projector, cfg.projector)):
+        K, Kt = est.K, true.K
+        out[key] = {"fx_pct": float(100 * (K[0, 0] / Kt[0, 0] - 1)), "fy_pct": float(100 * (K[1, 1] / Kt[1, 1] - 1)),
+                    "cx_px": float(K[0, 2] - Kt[0, 2]), "cy_px": float(K[1, 2] - Kt[1, 2])}
+    T, Tt = cal.T_proj_color, cfg.T_proj_color
+    out["T_proj_color"] = {"translation_mm": float(np.linalg.norm(T[:3, 3] - Tt[:3, 3])),
+                           "rotation_deg": _rot_deg(T[:3, :3] @ Tt[:3, :3].T)}
+    return out

@@ -1,0 +1,276 @@
+"""``omnisurface calibrate camera|procam`` and ``omnisurface sim calibrate``."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from app import __version__
+from app.cli.common import fail
+
+
+def register(sub, sim_sub) -> None:
+    cal = sub.add_parser("calibrate", help="calibrate the camera, or camera + projector, from captured images")
+    cal_sub = cal.add_subparsers(dest="calibrate_command")
+    c = cal_sub.add_parser("camera", help="camera intrinsics from board images")
+    c.add_argument("--images", type=Path, required=True, metavar="DIR", help="folder of board images")
+    c.add_argument("--board", required=True, metavar="SPEC",
+                   help="chess:COLSxROWS:SQUARE_MM (inner corners) or charuco:COLSxROWS:SQUARE_MM:MARKER_MM:DICT")
+    c.add_argument("--model", default="standard", choices=["standard", "rational"],
+                   help="distortion model: standard = k1 k2 p1 p2 k3, rational = + k4 k5 k6")
+    c.add_argument("--out", type=Path, required=True, metavar="FILE.json")
+    c.add_argument("--json", action="store_true", help="print one JSON object instead of a summary")
+
+    p = cal_sub.add_parser("procam", help="camera + projector from Gray code captures of a board")
+    p.add_argument("--captures", type=Path, required=True, metavar="DIR",
+                   help="one folder per board pose, each with the camera images in pattern order "
+                        "(Gray code pairs, white, black), e.g. graycode_00.png ...")
+    p.add_argument("--projector", required=True, metavar="WxH", help="projector resolution, e.g. 1920x1080")
+    p.add_argument("--board", required=True, metavar="SPEC")
+    p.add_argument("--step", type=int, default=1, help="Gray code pattern step (projector px per stripe)")
+    p.add_argument("--camera", type=Path, default=None, metavar="FILE.json",
+                   help="camera intrinsics from an earlier calibration (default: from the white images)")
+    p.add_argument("--black-thr", type=float, default=40.0, help="white - black contrast a lit pixel needs")
+    p.add_argument("--white-thr", type=float, default=5.0, help="pattern - inverse difference a bit needs")
+    p.add_argument("--out", type=Path, required=True, metavar="FILE.json")
+    p.add_argument("--json", action="store_true")
+
+    s = sim_sub.add_parser("calibrate", help="the whole calibration flow on the virtual rig")
+    s.add_argument("--surface", default="plane", help="plane, wavy, corner, floor, boxes, or a .npy height map")
+    s.add_argument("--spacing", type=float, default=None, metavar="MM")
+    s.add_argument("--poses", type=int, default=12, help="board poses with Gray code (default 12)")
+    s.add_argument("--camera-views", type=int, default=12, help="extra camera-only board views (default 12)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--scale", type=float, default=1.0, help="device resolution factor (default 1)")
+    s.add_argument("--out", type=Path, required=True, metavar="FILE.json")
+    s.add_argument("--json", action="store_true")
+
+
+
+def _images_in(folder: Path) -> list[Path]:
+    from calibration.camera import IMAGE_SUFFIXES
+
+    return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+
+
+def _camera_json(model, rms) -> dict:
+    return {"K": model.K.tolist(), "dist": model.dist.tolist(), "rms_px": rms, "image_size": list(model.size)}
+
+
+def cmd_camera(args) -> int:
+    from calibration.boards import BoardSpec
+    from calibration.calfile import Calibration, save_calibration
+    from calibration.camera import calibrate_camera_images
+    from calibration.errors import CalibrationError
+
+    try:
+        spec = BoardSpec.parse(args.board)
+        if not args.images.is_dir():
+            raise CalibrationError(f"image folder not found: {args.images}")
+        paths = _images_in(args.images)
+        if not paths:
+            raise CalibrationError(f"no images (.png, .jpg, ...) in {args.images}")
+        res = calibrate_camera_images(paths, spec, model=args.model)
+    except (CalibrationError, ValueError) as exc:
+        return fail(str(exc))
+    report = res.report()
+    cal = Calibration(camera=res.model, device={"kind": "images", "name": str(args.images.name), "serial": ""},
+                      reports={"camera": report},
+                      observations={"board": str(spec), "camera_size": list(res.model.size)}, app_version=__version__)
+    save_calibration(cal, args.out)
+    out = {"rms_px": res.rms_px, "K": res.model.K.tolist(), "dist": res.model.dist.tolist(),
+           "image_size": list(res.model.size), "views_used": len(res.views_used),
+           "views_rejected": report["views_rejected"], "worst_view": report["worst_view"],
+           "per_view_rms_px": report["per_view_rms_px"], "std": report["std"],
+           "coverage_fraction": report["coverage_fraction"], "out": str(args.out)}
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    K = res.model.K
+    print(f"camera calibrated from {len(res.views_used)} views: RMS {res.rms_px:.3f} px "
+          f"(worst {report['worst_view']}: {res.per_view_rms_px[report['worst_view']]:.3f} px)")
+    print(f"  fx {K[0, 0]:.2f} +- {res.std['fx']:.2f}  fy {K[1, 1]:.2f} +- {res.std['fy']:.2f}  "
+          f"cx {K[0, 2]:.2f} +- {res.std['cx']:.2f}  cy {K[1, 2]:.2f} +- {res.std['cy']:.2f} px")
+    print(f"  dist {np.array2string(res.model.dist, precision=5)}")
+    print(f"  image coverage {100 * report['coverage_fraction']:.0f} % of an 8x6 grid")
+    for r in report["views_rejected"]:
+        print(f"  rejected {r['view']}: {r['reason']}")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _procam_json(cal, pc) -> dict:
+    return {"camera": _camera_json(cal.camera, pc.camera_rms_px),
+            "projector": _camera_json(cal.projector, pc.projector_rms_px),
+            "stereo_rms_px": pc.stereo_rms_px, "R_proj_color": cal.T_proj_color[:3, :3].tolist(),
+            "t_proj_color_mm": cal.T_proj_color[:3, 3].tolist(), "poses_used": len(pc.per_pose),
+            "baseline_mm": pc.baseline_mm, "angle_deg": pc.angle_deg, "warnings": pc.warnings}
+
+
+def cmd_procam(args) -> int:
+    import cv2
+
+
+    from calibration.boards import BoardSpec
+    from calibration.calfile import Calibration, load_calibration, save_calibration
+    from calibration.camera import calibrate_camera, read_images
+    from calibration.detect import detect_board
+    from calibration.errors import CalibrationError
+    from calibration.graycode import GrayCodeLayout, corners_to_projector, decode
+    from calibration.procam import MIN_POSES, ProcamPose, calibrate_procam
+
+    try:
+        spec = BoardSpec.parse(args.board)
+        try:
+            w, h = (int(v) for v in args.projector.lower().split("x"))
+        except ValueError:
+            raise CalibrationError(f"--projector must be WIDTHxHEIGHT, e.g. 1920x1080, got {args.projector!r}")
+        layout = GrayCodeLayout((w, h), args.step)
+        if not args.captures.is_dir():
+            raise CalibrationError(f"captures folder not found: {args.captures}")
+        folders = sorted(p for p in args.captures.iterdir() if p.is_dir())
+        if not folders:
+            raise CalibrationError(f"no pose folders in {args.captures} (one folder per board pose)")
+        from calibration.graycode import patterns
+
+        first_pattern = patterns((w, h), args.step)[0]
+        poses, dets, lines = [], [], []
+        cam_size = None
+        for folder in folders:
+            paths = _images_in(folder)
+            if paths:
+                first = cv2.imread(str(paths[0]), cv2.IMREAD_GRAYSCALE)
+                if first is not None and first.shape == first_pattern.shape and np.array_equal(first, first_pattern):
+                    lines.append(f"{folder.name}: holds the projected patterns themselves, not a capture; skipped")
+                    continue
+            if len(paths) != layout.n_images:
+                raise CalibrationError(f"{folder.name}: {len(paths)} images, but a {w}x{h} projector with step "
+                                       f"{args.step} needs {layout.n_images} (Gray code pairs, white, black)")
+            images, size = read_images(paths)
+            if cam_size is not None and size != cam_size:
+                raise CalibrationError(f"{folder.name}: images are {size[0]}x{size[1]}, earlier poses "
+                                       f"{cam_size[0]}x{cam_size[1]}")
+            cam_size = size
+            det = detect_board(images[-2], spec, name=folder.name)
+            if det is None:
+                lines.append(f"{folder.name}: board {spec} not found in the white image; pose skipped")
+                continue
+            dec = decode(images, layout, black_thr=args.black_thr, white_thr=args.white_thr)
+            spacing = np.median(np.linalg.norm(np.diff(det.image_px, axis=0), axis=1))
+            hw = max(6, int(round(0.6 * spacing)))
+            cp = corners_to_projector(dec, det.image_px, half_window=hw, min_points=max(20, hw * hw // 4))
+            keep = cp.kept
+            info = {"corners_found": int(len(keep)), "corners_dropped": int((~keep).sum()),
+                    "homography_residual_px_median": float(np.nanmedian(cp.residual_px)) if keep.any() else None,
+                    "homography_residual_px_max": float(np.nanmax(cp.residual_px)) if keep.any() else None,
+                    "decode": dec.report}
+            lines.append(f"{folder.name}: decoded {100 * dec.report['valid_of_lit']:.0f} % of lit pixels "
+                         f"({100 * dec.report['valid_fraction']:.0f} % of the image), "
+                         f"{int(keep.sum())}/{len(keep)} corners with projector coordinates, homography residual "
+                         f"median {info['homography_residual_px_median'] or float('nan'):.3f} px")
+            poses.append(ProcamPose(folder.name, det.object_mm[keep], det.image_px[keep], cp.proj_px[keep], info))
+            dets.append(det)
+        if len(poses) < MIN_POSES:
+            for ln in lines:
+                print(ln, file=sys.stderr)
+        camera = None
+        if args.camera is not None:
+            camera = load_calibration(args.camera).camera
+            if tuple(camera.size) != tuple(cam_size):
+                raise CalibrationError(f"{args.camera}: camera is {camera.size[0]}x{camera.size[1]}, the captures "
+                                       f"are {cam_size[0]}x{cam_size[1]}")
+        pc = calibrate_procam(poses, cam_size, (w, h), camera=camera)
+        cam_report = {"source": str(args.camera)} if camera is not None else \
+            calibrate_camera(dets, cam_size, reject_outliers=False).report() if len(dets) >= 4 else {}
+    except (CalibrationError, ValueError) as exc:
+        return fail(str(exc))
+
+    cal = Calibration(camera=pc.camera, projector=pc.projector, T_proj_color=pc.T_proj_color,
+                      device={"kind": "images", "name": args.captures.name, "serial": ""},
+                      reports={"camera": cam_report, "procam": pc.report()},
+                      observations={"board": str(spec), "camera_size": list(cam_size), "projector_size": [w, h],
+                                    "procam_poses": [p.to_json() for p in poses]}, app_version=__version__)
+    save_calibration(cal, args.out)
+    out = _procam_json(cal, pc)
+    out["out"] = str(args.out)
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    for ln in lines:
+        print(ln)
+    print(f"camera RMS {pc.camera_rms_px:.3f} px, projector RMS {pc.projector_rms_px:.3f} px, "
+          f"stereo RMS {pc.stereo_rms_px:.3f} px over {len(pc.per_pose)} poses")
+    Kp = pc.projector.K
+    print(f"  projector fx {Kp[0, 0]:.1f} fy {Kp[1, 1]:.1f} cx {Kp[0, 2]:.1f} cy {Kp[1, 2]:.1f} px; "
+          f"baseline {pc.baseline_mm:.1f} mm, angle {pc.angle_deg:.1f} deg")
+    for wmsg in pc.warnings:
+        print(f"  warning: {wmsg}")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_sim_calibrate(args) -> int:
+    from app.system.progress import Progress
+    from app.sim import load_surface
+    from app.calibrate.simulated import compare_to_truth, simulate_calibration
+    from calibration.calfile import save_calibration
+    from calibration.errors import CalibrationError
+
+    try:
+        surface = load_surface(args.surface, args.spacing)
+    except ValueError as exc:
+        return fail(str(exc))
+    t0 = time.perf_counter()
+    last = [0.0]
+
+    def progress(p: Progress) -> None:
+        if not args.json and time.perf_counter() - last[0] > 2.0:
+            last[0] = time.perf_counter()
+            print(f"  {p.message} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
+
+    try:
+        cal, rig = simulate_calibration(surface, poses=args.poses, camera_views=args.camera_views, seed=args.seed,
+                                        scale=args.scale, on_progress=progress)
+    except (CalibrationError, RuntimeError) as exc:
+        return fail(str(exc))
+    errors = compare_to_truth(cal, rig)
+    cal.reports["vs_truth"] = errors
+    save_calibration(cal, args.out)
+    pr = cal.reports["procam"]
+    out = {"camera": _camera_json(cal.camera, cal.reports["camera"]["rms_px"]),
+           "projector": _camera_json(cal.projector, pr["projector_rms_px"]), "stereo_rms_px": pr["stereo_rms_px"],
+           "R_proj_color": cal.T_proj_color[:3, :3].tolist(), "t_proj_color_mm": cal.T_proj_color[:3, 3].tolist(),
+           "poses_used": pr["poses_used"], "vs_truth": errors, "seconds": round(time.perf_counter() - t0, 1),
+           "surface": surface.name, "out": str(args.out)}
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    e = errors
+    print(f"virtual rig '{surface.name}', {pr['poses_used']} poses, {time.perf_counter() - t0:.0f} s")
+    print(f"  camera RMS {cal.reports['camera']['rms_px']:.3f} px, projector RMS {pr['projector_rms_px']:.3f} px, "
+          f"stereo RMS {pr['stereo_rms_px']:.3f} px")
+    print(f"  vs truth: camera fx {e['camera']['fx_pct']:+.3f} % fy {e['camera']['fy_pct']:+.3f} % "
+          f"pp ({e['camera']['cx_px']:+.2f}, {e['camera']['cy_px']:+.2f}) px")
+    print(f"            projector fx {e['projector']['fx_pct']:+.3f} % fy {e['projector']['fy_pct']:+.3f} % "
+          f"pp ({e['projector']['cx_px']:+.2f}, {e['projector']['cy_px']:+.2f}) px")
+    print(f"            T_proj_color {e['T_proj_color']['translation_mm']:.3f} mm, "
+          f"{e['T_proj_color']['rotation_deg']:.4f} deg")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def dispatch(args) -> int:
+    if args.command == "calibrate" and args.calibrate_command == "camera":
+        return cmd_camera(args)
+    if args.command == "calibrate" and args.calibrate_command == "procam":
+        return cmd_procam(args)
+    if args.command == "sim" and getattr(args, "sim_command", None) == "calibrate":
+        return cmd_sim_calibrate(args)
+    print("usage: omnisurface calibrate camera|procam ...  (see --help)", file=sys.stderr)
+    return 2
+
+

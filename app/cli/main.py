@@ -1,0 +1,161 @@
+"""The ``omnisurface`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from app import __version__
+from app.cli.common import fail, print_result
+
+
+def _add_surface_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--surface", default="wavy", help="plane, wavy, corner, floor, boxes, or a .npy height map (mm)")
+    p.add_argument("--spacing", type=float, default=None, metavar="MM", help="grid spacing of a .npy height map")
+    p.add_argument("--seed", type=int, default=0, help="random seed (frames are deterministic from it)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="omnisurface", description="Distortion-free projection onto non-flat "
+                                     "workspaces with a projector and a RealSense D435.")
+    parser.add_argument("--version", action="version", version=f"omnisurface {__version__}")
+    sub = parser.add_subparsers(dest="command")
+
+    sim = sub.add_parser("sim", help="the virtual rig (simulated D435 + projector + surface)")
+    sim_sub = sim.add_subparsers(dest="sim_command")
+    r = sim_sub.add_parser("render", help="render one colour and depth frame with ground truth")
+    _add_surface_args(r)
+    r.add_argument("--projector-image", type=Path, default=None, metavar="PNG",
+                   help="image the projector shows (default: a grid test pattern)")
+    r.add_argument("--board", default=None, metavar="SPEC",
+                   help="also place a calibration board, e.g. chess:9x6:25 or charuco:5x7:40:20:DICT_6X6_250")
+    r.add_argument("--noise-free", action="store_true", help="no depth or sensor noise")
+    r.add_argument("--scale", type=float, default=1.0, help="resolution factor of every device (default 1)")
+    r.add_argument("--out", type=Path, required=True, metavar="DIR")
+    r.add_argument("--overwrite", action="store_true", help="replace files already in DIR")
+
+    b = sim_sub.add_parser("bench", help="time the virtual rig's frames on this machine")
+    b.add_argument("--surface", default="wavy")
+    b.add_argument("--frames", type=int, default=15, help="frames timed per figure (median reported)")
+    b.add_argument("--scale", type=float, default=1.0)
+    b.add_argument("--json", action="store_true", help="print one JSON object")
+
+    from app.cli import calibrate as cli_calibrate
+    cli_calibrate.register(sub, sim_sub)
+    from app.cli import devices as cli_devices
+    cli_devices.register(sub)
+    from app.cli import surface as cli_surface
+    cli_surface.register(sub)
+    from app.cli import refine as cli_refine
+    cli_refine.register(sub)
+    from app.cli import serve as cli_serve
+    cli_serve.register(sub)
+    return parser
+
+
+
+def cmd_sim_render(args) -> int:
+    import cv2
+
+    from app.io import atomic_write_json, atomic_write_png, check_writable
+    from app.sim import RigConfig, VirtualRig, load_surface
+    from app.sim.geometry import make_T, rot_xyz_deg
+    from app.viz import depth_false_colour, grid_pattern
+
+    try:
+        surface = load_surface(args.surface, args.spacing)
+    except ValueError as exc:
+        return fail(str(exc))
+    out: Path = args.out
+    names = ["color.png", "depth_mm.png", "depth_colour.png", "truth.json"]
+    try:
+        check_writable([out / n for n in names], args.overwrite)
+    except FileExistsError as exc:
+        return fail(str(exc))
+    cfg = RigConfig(seed=args.seed)
+    if args.scale != 1.0:
+        cfg = cfg.scaled(args.scale)
+    if args.noise_free:
+        cfg = cfg.noise_free()
+    rig = VirtualRig(surface, cfg)
+    w, h = rig.projector.size
+    if args.projector_image is not None:
+        img = cv2.imread(str(args.projector_image), cv2.IMREAD_COLOR)
+        if img is None:
+            return fail(f"cannot read projector image {args.projector_image}")
+        if img.shape[:2] != (h, w):
+            img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+    else:
+        img = grid_pattern((w, h), step_px=max(8, round(60 * w / 1920)), thickness=max(1, round(3 * w / 1920)))
+    if args.board:
+        try:
+            # a board 80 mm in front of the base plane, tilted by 25 degrees, seen by the camera
+            rig.place_board(args.board, make_T(rot_xyz_deg(180 + 25, 10, 5), [-100.0, 60.0, 80.0]))
+        except ValueError as exc:
+            return fail(str(exc))
+    print(f"rendering {surface.name} at {rig.config.color.size[0]}x{rig.config.color.size[1]} ...", file=sys.stderr)
+    rig.projector.show(img)
+    frames = rig.camera.read()
+    depth_mm = frames.depth_mm
+    depth_png = np.clip(np.round(depth_mm), 0, 65535).astype(np.uint16)
+    atomic_write_png(out / "color.png", frames.color)
+    atomic_write_png(out / "depth_mm.png", depth_png)
+    atomic_write_png(out / "depth_colour.png", depth_false_colour(depth_mm))
+    truth = rig.truth.models()
+    valid = depth_mm > 0
+    truth["render"] = {"seed": args.seed, "noise_free": bool(args.noise_free),
+                       "projector_image": str(args.projector_image) if args.projector_image else "grid",
+                       "depth_valid_fraction": float(valid.mean()),
+                       "depth_range_mm": [float(depth_mm[valid].min()), float(depth_mm[valid].max())]
+                       if valid.any() else None}
+    atomic_write_json(out / "truth.json", truth)
+    for n in names:
+        print(out / n)
+    return 0
+
+
+def cmd_sim_bench(args) -> int:
+    from app.bench.rig import run_bench
+
+    print_result(run_bench(args.surface, frames=args.frames, scale=args.scale), args.json, width=32)
+    return 0
+
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command == "sim" and args.sim_command == "render":
+        return cmd_sim_render(args)
+    if args.command == "sim" and args.sim_command == "bench":
+        return cmd_sim_bench(args)
+    if args.command == "calibrate" or (args.command == "sim" and args.sim_command == "calibrate"):
+        from app.cli import calibrate as cli_calibrate
+        return cli_calibrate.dispatch(args)
+    if args.command in ("evaluate", "bench", "demo"):
+        from app.cli import surface as cli_surface
+        return cli_surface.dispatch(args)
+    if args.command in ("devices", "record"):
+        from app.cli import devices as cli_devices
+        return cli_devices.dispatch(args)
+    if args.command == "bench-refine":
+        from app.cli import refine as cli_refine
+        return cli_refine.dispatch(args)
+    if args.command == "serve":
+        from app.cli import serve as cli_serve
+        return cli_serve.run(args)
+    if args.command == "api-schema":
+        from app.cli import serve as cli_serve
+        return cli_serve.run_schema(args)
+    if args.command == "api-bench":
+        from app.cli import serve as cli_serve
+        return cli_serve.run_bench(args)
+    parser.print_help()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

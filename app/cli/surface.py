@@ -1,0 +1,184 @@
+"""Command line of the surface / warp engine: ``evaluate``, ``bench``, ``demo``.
+
+Registered by :mod:`app.cli.main` (``register(subparsers)``, ``dispatch(args)``)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from app.cli.common import fail, print_result
+
+COMMANDS = ("evaluate", "bench", "demo")
+
+
+def register(sub) -> None:
+    e = sub.add_parser("evaluate", help="metric accuracy of the pre-warp on the virtual rig (the paper's sec. 4.5)")
+    src = e.add_mutually_exclusive_group(required=True)
+    src.add_argument("--calib", type=Path, metavar="FILE.json", help="the calibration under test")
+    src.add_argument("--truth-calibration", action="store_true",
+                     help="use the virtual rig's exact calibration (the error floor of the warp itself)")
+    e.add_argument("--surface", default="wavy", help="plane, wavy, corner, floor, boxes, or a .npy height map (mm)")
+    e.add_argument("--spacing", type=float, default=None, metavar="MM", help="grid spacing of a .npy height map")
+    e.add_argument("--method", choices=("geometric", "paper"), default="geometric")
+    e.add_argument("--points", type=int, default=40, help="number of target points (default 40)")
+    e.add_argument("--seed", type=int, default=0, help="seed of the rig's noise and of the targets")
+    e.add_argument("--scale", type=float, default=1.0,
+                   help="resolution factor of the virtual rig (must match the calibration; default 1)")
+    e.add_argument("--view", default=None, metavar="X,Y,Z",
+                   help="perspective viewing model: the eye in the plane frame (mm); default orthographic")
+    e.add_argument("--plot", type=Path, default=None, metavar="PNG", help="write the paper's Fig. 7 plot here")
+    e.add_argument("--overwrite", action="store_true", help="replace an existing plot file")
+    e.add_argument("--json", action="store_true", help="print one JSON object (default: a readable summary)")
+
+    b = sub.add_parser("bench", help="time the live path (refine + warp map + remap) against one remap")
+    b.add_argument("--frames", type=int, default=10000, help="frames timed (default 10000, also the RSS window)")
+    b.add_argument("--method", choices=("geometric", "paper"), default="geometric")
+    b.add_argument("--surface", default="wavy")
+    b.add_argument("--threads", type=int, default=None, help="OpenCV threads (default: OpenCV's choice)")
+    b.add_argument("--full-depth", action="store_true",
+                   help="refine the whole depth frame, not only the part the projector's rays can cross")
+    b.add_argument("--json", action="store_true", help="print one JSON object")
+
+    d = sub.add_parser("demo", help="headless demo on the virtual rig: calibrate, area, live, evaluate, pictures")
+    d.add_argument("--out", type=Path, required=True, metavar="DIR")
+    d.add_argument("--surface", default="wavy")
+    d.add_argument("--seconds", type=float, default=3.0, help="how long the live pipeline runs (default 3)")
+    d.add_argument("--scale", type=float, default=1.0, help="resolution factor of the virtual rig (default 1)")
+    dsrc = d.add_mutually_exclusive_group()
+    dsrc.add_argument("--truth-calibration", action="store_true",
+                      help="use the rig's exact calibration instead of calibrating it")
+    dsrc.add_argument("--calib", type=Path, default=None, metavar="FILE.json",
+                      help="use this calibration (e.g. from omnisurface sim calibrate) instead of calibrating")
+    d.add_argument("--overwrite", action="store_true", help="replace files already in DIR")
+
+
+
+def dispatch(args) -> int:
+    if args.command == "evaluate":
+        return cmd_evaluate(args)
+    if args.command == "bench":
+        return cmd_bench(args)
+    if args.command == "demo":
+        return cmd_demo(args)
+    raise ValueError(f"not a surface command: {args.command}")
+
+
+def _rig_config(args, cal):
+    from app.sim import RigConfig
+
+    cfg = RigConfig(seed=args.seed)
+    if args.scale != 1.0:
+        cfg = cfg.scaled(args.scale)
+    if tuple(cal.projector.size) != tuple(cfg.projector.size):
+        raise ValueError(f"the calibration's projector is {cal.projector.size[0]}x{cal.projector.size[1]} px, the "
+                         f"virtual rig's at --scale {args.scale:g} is {cfg.projector.size[0]}x{cfg.projector.size[1]}"
+                         " px: pass the --scale the calibration was made at")
+    return cfg
+
+
+def cmd_evaluate(args) -> int:
+    from app.accuracy.evaluate import evaluate, fig7_plot
+    from app.io import atomic_write_png, check_writable
+    from app.sim import load_surface
+    from app.warp import Perspective
+    from calibration.calfile import CalibrationFileError, load_calibration
+
+    if args.points < 1:
+        return fail("--points must be at least 1")
+    try:
+        surface = load_surface(args.surface, args.spacing)
+    except ValueError as exc:
+        return fail(str(exc))
+    if args.truth_calibration:
+        from app.sim import RigConfig, VirtualRig
+
+        cfg = RigConfig(seed=args.seed)
+        if args.scale != 1.0:
+            cfg = cfg.scaled(args.scale)
+        cal = VirtualRig(surface, cfg).truth.calibration()
+    else:
+        try:
+            cal = load_calibration(args.calib)
+        except CalibrationFileError as exc:
+            return fail(str(exc))
+    view = None
+    if args.view:
+        try:
+            eye = tuple(float(v) for v in args.view.split(","))
+            view = Perspective(eye)
+        except ValueError as exc:
+            return fail(f"--view: expected X,Y,Z in mm with Z > 0 ({exc})")
+    if args.plot is not None:
+        try:
+            check_writable([args.plot], args.overwrite)
+        except FileExistsError as exc:
+            return fail(str(exc))
+    try:
+        cfg = _rig_config(args, cal)
+        res = evaluate(cal, surface, method=args.method, points=args.points, seed=args.seed, config=cfg, view=view,
+                       progress=lambda m: print(m + " ...", file=sys.stderr))
+    except ValueError as exc:
+        return fail(str(exc))
+    except RuntimeError as exc:        # AreaDetectionError and friends
+        return fail(str(exc))
+    s = res.summary
+    if args.plot is not None:
+        title = (f"{s['surface']}, {s['method']}: RMSE {s['rmse_mm']:.2f} mm, mean {s['mean_mm']:.2f} mm, "
+                 f"max {s['max_mm']:.2f} mm, n = {s['n']}") if s["n"] else f"{s['surface']}: no dot found"
+        atomic_write_png(args.plot, fig7_plot(res.targets_mm, res.landed_mm, res.size_mm, title=title))
+        s["plot"] = str(args.plot)
+    if args.json:
+        print(json.dumps(s))
+    else:
+        for k in ("surface", "method", "n", "rmse_mm", "mean_mm", "max_mm", "error_pct", "correction_area_mm"):
+            print(f"{k:20s} {s[k]}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from app.bench.live import run_bench
+
+    if args.frames < 1:
+        return fail("--frames must be at least 1")
+    res = run_bench(frames=args.frames, surface=args.surface, method=args.method, threads=args.threads,
+                    crop_depth=not args.full_depth,
+                    progress=lambda m: print(m, file=sys.stderr))
+
+    print_result(res, args.json)
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from app.accuracy.demo import DEMO_FILES, run_demo
+    from app.io import check_writable
+
+    try:
+        check_writable([args.out / n for n in DEMO_FILES], args.overwrite)
+    except FileExistsError as exc:
+        return fail(str(exc))
+    if args.seconds <= 0:
+        return fail("--seconds must be positive")
+    cal = None
+    if args.calib is not None:
+        from calibration.calfile import CalibrationFileError, load_calibration
+        try:
+            cal = load_calibration(args.calib)
+        except CalibrationFileError as exc:
+            return fail(str(exc))
+    try:
+        report = run_demo(args.out, surface=args.surface, seconds=args.seconds, scale=args.scale,
+                          truth_calibration=args.truth_calibration, calibration=cal,
+                          calibration_path=str(args.calib) if args.calib else None,
+                          progress=lambda m: print(m, file=sys.stderr))
+    except (ValueError, RuntimeError) as exc:
+        return fail(str(exc))
+    for n in DEMO_FILES:
+        print(args.out / n)
+    ev = report["evaluation"]
+    fps = report["live"]["fps"]
+    if ev["n"]:
+        print(f"geometric RMSE {ev['rmse_mm']:.3f} mm, max {ev['max_mm']:.3f} mm over {ev['n']} targets; live "
+              + (f"{fps:.1f} fps" if fps else f"{report['live']['frames']} frame(s)"), file=sys.stderr)
+    return 0

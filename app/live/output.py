@@ -1,0 +1,101 @@
+"""Where the live pipeline's frames go: :class:`LiveOutput`, a
+:class:`~app.devices.base.ProjectorOutput` that keeps the newest frame for the
+projector window and the views."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+
+class LiveOutput:
+    """The pipeline's :class:`~app.devices.base.ProjectorOutput` (called from its worker thread).
+
+    The pipeline renders every frame into the same buffer, so ``show`` copies the
+    frame into one of a few buffers of its own: the frame handed out by
+    :meth:`take` (and by :meth:`peek`) stays as it was until the next take
+    (peek), however many frames come meanwhile (no torn frame on the projector).
+
+    ``tag`` (optional, called on the caller's thread with each frame) returns what
+    belongs with the frame (the warp map that made it); :meth:`peek` gives both."""
+
+    def __init__(self, size: tuple[int, int], sink=None, tag=None) -> None:
+        self.size = tuple(size)
+        self.sink = sink
+        self.tag = tag
+        self._lock = threading.Lock()
+        self._latest: np.ndarray | None = None
+        self._latest_tag = None
+        self._given: np.ndarray | None = None    # the frame take handed out last
+        self._peeked: np.ndarray | None = None   # the frame peek handed out last
+        self._pool: list[np.ndarray] = []
+        self._seq = 0
+        self._taken = 0
+        #: set on every new frame (a reader may wait on it and clear it)
+        self.fresh = threading.Event()
+        #: True: every frame goes out black (the robot API's blank; the operator's Blank stops Live)
+        self.blank = False
+        self._black = None
+        self._show_lock = threading.Lock()
+
+    def _buffer(self, img: np.ndarray) -> np.ndarray:
+        """A buffer of ``img``'s shape that nobody holds (under ``_lock``)."""
+        busy = (self._latest, self._given, self._peeked)
+        self._pool = [b for b in self._pool if b.shape == img.shape or any(b is x for x in busy)]
+        for b in self._pool:
+            if b.shape == img.shape and not any(b is x for x in busy):
+                return b
+        b = np.empty_like(img)
+        self._pool.append(b)
+        return b
+
+    def show(self, image: np.ndarray) -> None:
+        img = np.asarray(image)
+        w, h = self.size
+        if img.dtype != np.uint8 or img.shape[:2] != (h, w):
+            raise ValueError(f"projector frame must be uint8 ({h}, {w}[, 3]), got {img.dtype} {img.shape}")
+        with self._show_lock:         # set_blank's black frame is never followed by an older one
+            if self.blank:
+                if self._black is None or self._black.shape != img.shape:
+                    self._black = np.zeros_like(img)
+                img = self._black     # never written again: no copy needed
+            else:
+                with self._lock:
+                    buf = self._buffer(img)
+                np.copyto(buf, img)
+                img = buf
+            if self.sink is not None:
+                self.sink(img)
+            tag = self.tag() if self.tag is not None else None
+            with self._lock:
+                self._latest = img
+                self._latest_tag = tag
+                self._seq += 1
+            self.fresh.set()
+
+    def set_blank(self, on: bool) -> None:
+        """Blank (or not) from now on; blanking shows black at once (a frozen output too)."""
+        with self._show_lock:
+            self.blank = bool(on)
+        if on:
+            w, h = self.size
+            self.show(np.zeros((h, w, 3), np.uint8))
+
+    def take(self) -> np.ndarray | None:
+        """The newest frame if one arrived since the last take, else None. The frame is
+        not written again until the next take."""
+        with self._lock:
+            if self._seq == self._taken:
+                return None
+            self._taken = self._seq
+            self._given = self._latest
+            return self._latest
+
+    def peek(self):
+        """(seq, frame, tag) of the newest frame, taken or not ((0, None, None) before
+        the first): for a second reader (the Live page's views) beside :meth:`take`.
+        The frame is not written again until the next peek."""
+        with self._lock:
+            self._peeked = self._latest
+            return self._seq, self._latest, self._latest_tag

@@ -1,0 +1,227 @@
+"""Step 3, projector calibration: per board pose the Gray code through the projector window, the decoded map, the corners; Calibrate."""
+
+from __future__ import annotations
+
+from functools import partial
+
+import cv2
+import numpy as np
+import pyqtgraph as pg
+from PySide6.QtCore import Qt
+from PySide6.QtWidgets import QHBoxLayout, QLabel, QListWidget, QPushButton
+
+from app import __version__
+from app.calibrate.jobs import gray_code_job, place_virtual_board_job, settle_frames
+from app.session import Event, Session, StepStatus
+from calibration.calfile import Calibration
+from calibration.quality import PROJECTOR_GATE_STEREO_RMS_PX, VIRTUAL_PROJECTOR_POSES
+from ui.controller import DeviceController
+from ui.workers import Worker
+from ui.pages.camera import CameraCalibrationPage
+from ui.pages.common import StepPage, adopt_new_toplevels, closed_polyline, image_view, page_layout
+
+
+# --- step 3 ------------------------------------------------------------------------------------
+class ProjectorCalibrationPage(StepPage):
+    """Gray code per board pose, the decoded map and corners, Calibrate, the rig picture."""
+
+    def __init__(self, session: Session, controller: DeviceController, camera_page: CameraCalibrationPage,
+                 parent=None) -> None:
+        super().__init__(session, controller, "Projector calibration", parent)
+        self.camera_page = camera_page
+        self.captures: list[dict] = []
+        self.result = None
+        self._virtual_poses: list | None = None
+        self._virtual_k = 0
+
+        self.virtual_button = QPushButton("Virtual board: next pose")
+        self.virtual_button.setToolTip("virtual rig only: places the simulated board at the next generated pose "
+                                       "inside the projected area")
+        self.capture_button = QPushButton("Capture pose (Gray code)")
+        self.drop_button = QPushButton("Drop pose")
+        self.calibrate_button = QPushButton("Calibrate")
+        self.pose_list = QListWidget()
+        self.pose_list.setMaximumWidth(330)
+        self.result_label = QLabel("not calibrated (3 poses or more)")
+        self.result_label.setWordWrap(True)
+
+        self.plots = pg.GraphicsLayoutWidget()
+        self.plots.setBackground("k")
+        self.map_vb, self.map_item = image_view(self.plots, 0, 0, "decoded projector x")
+        self.map_item.setColorMap(pg.colormap.get("turbo"))
+        self.corners_item = pg.ScatterPlotItem(size=7, pen=pg.mkPen("w"), brush=None)
+        self.dropped_item = pg.ScatterPlotItem(size=9, pen=pg.mkPen("r"), brush=None, symbol="x")
+        self.map_vb.addItem(self.corners_item)
+        self.map_vb.addItem(self.dropped_item)
+        self.rig_plot = self.plots.addPlot(row=0, col=1, title="rig, top view (colour frame, mm)")
+        self.rig_plot.setAspectLocked(True)
+        self.rig_plot.setLabel("bottom", "x (mm)")
+        self.rig_plot.setLabel("left", "z (mm)")
+        self.rig_plot.invertY(True)
+
+        body = QHBoxLayout()
+        body.addWidget(self.pose_list)
+        body.addWidget(self.plots, 1)
+        page_layout(self, (self.virtual_button, self.capture_button, self.drop_button, self.calibrate_button), body)
+        self.virtual_button.clicked.connect(self.next_virtual_pose)
+        self.capture_button.clicked.connect(self.capture)
+        self.drop_button.clicked.connect(self.drop)
+        self.calibrate_button.clicked.connect(self.calibrate)
+        self.pose_list.currentRowChanged.connect(self._show_capture)
+        self._unsubscribe = session.subscribe(self._model_changed)
+        self.note.setText("Hold the board still inside the projected area; Capture runs the Gray code on the "
+                          "projector (the camera's exposure locked). 3 poses at least (6+ recommended), tilted "
+                          "in different directions.")
+        self._enable()
+        adopt_new_toplevels(self, self._toplevels_before)
+        self._toplevels_before = None  # the wrappers it held can go
+
+    def _model_changed(self, ev: Event) -> None:
+        if ev.field == "steps":
+            self._enable()
+
+    def _enable(self) -> None:
+        busy = self._busy()
+        self.virtual_button.setVisible(self._is_virtual())
+        self.virtual_button.setEnabled(not busy)
+        self.capture_button.setEnabled(self.controller.device is not None and not busy)
+        self.drop_button.setEnabled(bool(self.captures) and not busy)
+        self.calibrate_button.setEnabled(len(self.captures) >= 3 and not busy
+                                         and self.camera_page.camera_model() is not None)
+
+    def next_virtual_pose(self) -> Worker | None:
+        if not self._is_virtual():
+            self._say("the virtual board exists only on the virtual rig")
+            return None
+        self._virtual_k += 1
+        return self.start_job("virtual board", place_virtual_board_job, self.controller.device.rig,
+                              self.camera_page.spec(), self._virtual_poses, self._virtual_k - 1,
+                              VIRTUAL_PROJECTOR_POSES, 0, True, on_result=self._virtual_placed)
+
+    def _virtual_placed(self, poses) -> None:
+        self._virtual_poses = poses
+        self._say(f"virtual board at projector pose {self._virtual_k} of {len(poses)}: capture it")
+
+    def capture(self) -> Worker | None:
+        name = f"pose {len(self.captures) + 1:02d}"
+        return self.start_job("Gray code capture", gray_code_job, self.camera_page.spec(), name,
+                              settle_frames(self.controller.device), on_result=self._captured)
+
+    def _captured(self, c: dict) -> None:
+        self.captures.append(c)
+        p = c["pose"]
+        res = p.info.get("homography_residual_px_median")
+        self.pose_list.addItem(f"{c['name']}: {p.info['corners_found']} corners, "
+                               f"{p.info['corners_dropped']} dropped, residual "
+                               f"{'-' if res is None else f'{res:.2f}'} px, decoded "
+                               f"{100 * p.info['decode_valid_of_lit']:.0f} % of lit")
+        self.pose_list.setCurrentRow(len(self.captures) - 1)
+        self._say(f"{c['name']} captured")
+        self._enable()
+
+    def _show_capture(self, row: int) -> None:
+        if not 0 <= row < len(self.captures):
+            self.map_item.clear()
+            self.corners_item.setData([], [])
+            self.dropped_item.setData([], [])
+            return
+        c = self.captures[row]
+        dec, det, pose = c["dec"], c["det"], c["pose"]
+        m = np.where(dec.valid, dec.proj_x, np.nan).astype(np.float32)
+        self.map_item.setImage(m, autoLevels=False, levels=(0, float(self.controller.output.size[0] or 1)))
+        self.map_vb.autoRange(padding=0)
+        self.corners_item.setData(pose.camera_px[:, 0], pose.camera_px[:, 1])
+        kept = {tuple(np.round(q, 3)) for q in pose.camera_px}
+        dropped = np.array([q for q in det.image_px if tuple(np.round(q, 3)) not in kept]).reshape(-1, 2)
+        self.dropped_item.setData(dropped[:, 0], dropped[:, 1])
+
+    def drop(self) -> None:
+        row = self.pose_list.currentRow()
+        if 0 <= row < len(self.captures):
+            del self.captures[row]
+            self.pose_list.takeItem(row)
+            self._enable()
+
+    def calibrate(self) -> Worker | None:
+        from calibration.procam import calibrate_procam
+
+        model = self.camera_page.camera_model()
+        if model is None:
+            self._say("calibrate the camera first (step 2)")
+            return None
+        poses = [c["pose"] for c in self.captures]
+        return self.start_job("projector calibration", partial(calibrate_procam, camera=model), poses,
+                              tuple(model.size), tuple(self.controller.output.size), on_result=self._calibrated,
+                              uses_devices=False)
+
+    def _calibrated(self, pc) -> None:
+        self.result = pc
+        src = self.controller.device.source
+        cp = self.camera_page
+        cc = cp.result
+        spec = cp.spec()
+        reports = {"procam": pc.report()}
+        if cc is not None:
+            reports["camera"] = cc.report()
+        obs = {"board": str(spec), "camera_size": list(pc.camera.size), "projector_size": list(pc.projector.size),
+               "camera_views": [{"name": v.name, "image_px": v.image_px.tolist(), "ids": v.ids.tolist()}
+                                for v in cp.views],
+               "procam_poses": [c["pose"].to_json() for c in self.captures],
+               "source": {"kind": self.controller.device.choice.describe()}}
+        identity = getattr(src, "identity", None)
+        cal = Calibration(camera=cp.camera_model(), projector=pc.projector, T_proj_color=pc.T_proj_color,
+                          depth=getattr(src, "depth_model", None),
+                          T_color_depth=np.array(getattr(src, "T_color_depth", np.eye(4)), np.float64),
+                          depth_unit_mm=float(getattr(src, "depth_unit_mm", 1.0)),
+                          device=identity.to_json() if identity is not None else {"kind": "unknown", "name": "",
+                                                                                    "serial": ""},
+                          reports=reports, observations=obs, app_version=__version__)
+        self.session.set_calibration(cal, dirty=True)
+        ok = pc.stereo_rms_px <= PROJECTOR_GATE_STEREO_RMS_PX
+        text = (f"camera RMS {pc.camera_rms_px:.3f} px, projector RMS {pc.projector_rms_px:.3f} px, stereo RMS "
+                f"{pc.stereo_rms_px:.3f} px; baseline {pc.baseline_mm:.1f} mm, angle {pc.angle_deg:.1f} deg; "
+                f"projector fx {pc.projector.fx:.1f}, fy {pc.projector.fy:.1f}, cx {pc.projector.cx:.1f}, "
+                f"cy {pc.projector.cy:.1f}")
+        if pc.warnings:
+            text += "<br>" + "<br>".join(pc.warnings)
+        if not ok:
+            text += (f"<br><b>Quality gate not passed</b> (stereo RMS over {PROJECTOR_GATE_STEREO_RMS_PX} px): drop "
+                     "the pose with the largest residual or capture more poses")
+        self.result_label.setText(text)
+        self.session.set_step("projector", StepStatus("ok" if ok else "failed",
+                                                      f"stereo RMS {pc.stereo_rms_px:.2f} px"))
+        self.draw_rig(pc)
+        # the area step must be redone with a new calibration
+        self.session.set_step("area", StepStatus("todo", "the calibration changed: detect the area again"))
+
+    def draw_rig(self, pc) -> None:
+        """Camera and projector frusta (top view: x, z in the colour frame) over the board poses."""
+        p = self.rig_plot
+        p.clear()
+        depth = 600.0
+
+        def frustum(model, T_color_dev, colour):
+            w, h = model.size
+            uv = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64)
+            und = cv2.undistortPoints(uv.reshape(-1, 1, 2), model.K, model.dist).reshape(-1, 2)
+            rays = np.column_stack([und, np.ones(4)]) * depth
+            P = rays @ T_color_dev[:3, :3].T + T_color_dev[:3, 3]
+            o = T_color_dev[:3, 3]
+            for q in P:
+                p.plot([o[0], q[0]], [o[2], q[2]], pen=pg.mkPen(colour))
+            p.plot(*closed_polyline(P[:, [0, 2]]), pen=pg.mkPen(colour, style=Qt.PenStyle.DashLine))
+            p.plot([o[0]], [o[2]], pen=None, symbol="o", symbolBrush=colour)
+
+        frustum(pc.camera, np.eye(4), "#40c0ff")
+        frustum(pc.projector, np.linalg.inv(pc.T_proj_color), "#ffc040")
+        for c in self.captures:
+            pose = c["pose"]
+            ok, r, t = cv2.solvePnP(pose.object_mm.astype(np.float64), pose.camera_px.astype(np.float64),
+                                    pc.camera.K, pc.camera.dist)
+            if ok:
+                P = pose.object_mm @ cv2.Rodrigues(r)[0].T + t.ravel()
+                p.plot(P[:, 0], P[:, 2], pen=None, symbol="s", symbolSize=3, symbolBrush="#a0ffa0")
+
+    def dispose(self) -> None:
+        super().dispose()
+        self._unsubscribe()
