@@ -73,6 +73,44 @@ class Calibration:
     def has_projector(self) -> bool:
         return self.projector is not None
 
+    # --- building a record (the calibration steps write through these) -------------------
+
+    @classmethod
+    def for_camera(cls, camera: CameraModel, *, board: str, report: dict, device: dict,
+                   app_version: str, camera_views=None, source: dict | None = None) -> "Calibration":
+        """A camera-only calibration: the model, ``reports.camera`` and its observations
+        (:func:`observations_record`)."""
+        return cls(camera=camera, device=dict(device), reports={"camera": report},
+                   observations=observations_record(board, camera.size, camera_views=camera_views, source=source),
+                   app_version=app_version)
+
+    @classmethod
+    def for_procam(cls, procam, *, board: str, poses, device: dict, app_version: str,
+                   camera_report: dict | None = None, camera_views=None, source: dict | None = None,
+                   depth: CameraModel | None = None, T_color_depth=None, depth_unit_mm: float = 1.0,
+                   extra_reports: dict | None = None) -> "Calibration":
+        """A camera + projector calibration from a
+        :class:`~calibration.procam.ProcamCalibration` (its camera, projector,
+        ``T_proj_color`` and report) and the poses it was solved from.
+
+        ``reports`` holds ``camera`` (``camera_report``, left out when None), ``procam``
+        and then ``extra_reports``; the depth camera (``depth``, ``T_color_depth``
+        4x4 mm, ``depth_unit_mm``) comes from the device.
+        """
+        reports = {} if camera_report is None else {"camera": camera_report}
+        reports["procam"] = procam.report()
+        reports.update(extra_reports or {})
+        obs = observations_record(board, procam.camera.size, procam.projector.size, camera_views=camera_views,
+                                  procam_poses=poses, source=source)
+        return cls(camera=procam.camera, projector=procam.projector, T_proj_color=procam.T_proj_color, depth=depth,
+                   T_color_depth=np.eye(4) if T_color_depth is None else np.array(T_color_depth, np.float64),
+                   depth_unit_mm=float(depth_unit_mm), device=dict(device), reports=reports, observations=obs,
+                   app_version=app_version)
+
+    def set_projection_area(self, area) -> None:
+        """Record the area step's result (a ``ProjectionArea`` or its JSON object)."""
+        self.projection_area = area if isinstance(area, dict) or area is None else area.to_json()
+
     def to_json(self) -> dict:
         return {
             "format": FORMAT,
@@ -91,6 +129,31 @@ class Calibration:
             "projection_area": self.projection_area,
             "robot_frame": self.robot_frame,
         }
+
+
+def device_record(kind: str = "unknown", name: str = "", serial: str = "") -> dict:
+    """The ``device`` object of a calibration made without a device identity (image
+    folders: ``kind="images"``)."""
+    return {"kind": kind, "name": name, "serial": serial}
+
+
+def observations_record(board: str, camera_size, projector_size=None, camera_views=None, procam_poses=None,
+                        source: dict | None = None) -> dict:
+    """The ``observations`` object: ``board`` (its spec), ``camera_size`` and
+    ``projector_size`` ([w, h] px), ``camera_views`` (board detections: ``name``,
+    ``image_px``, ``ids``), ``procam_poses`` (:class:`~calibration.procam.ProcamPose`
+    JSON), ``source``; the ones given as None are left out."""
+    out = {"board": str(board), "camera_size": [int(v) for v in camera_size]}
+    if projector_size is not None:
+        out["projector_size"] = [int(v) for v in projector_size]
+    if camera_views is not None:
+        out["camera_views"] = [{"name": v.name, "image_px": v.image_px.tolist(), "ids": v.ids.tolist()}
+                               for v in camera_views]
+    if procam_poses is not None:
+        out["procam_poses"] = [p.to_json() for p in procam_poses]
+    if source is not None:
+        out["source"] = source
+    return out
 
 
 # --- validation ------------------------------------------------------------------------

@@ -60,7 +60,9 @@ class CameraCalibration:
         }
 
 
-def _coverage(views: list[Detection], size: tuple[int, int]) -> np.ndarray:
+def coverage_grid(views: list[Detection], size: tuple[int, int]) -> np.ndarray:
+    """(rows, cols) corner counts per cell of a ``COVERAGE_GRID`` over an image of
+    ``size`` (w, h) px."""
     gx, gy = COVERAGE_GRID
     grid = np.zeros((gy, gx), int)
     for v in views:
@@ -125,7 +127,7 @@ def calibrate_camera(views: list[Detection], size: tuple[int, int], model: str =
     return CameraCalibration(
         model=cam, rms_px=float(rms), per_view_rms_px={names[i]: float(e) for i, e in zip(active, per_view)},
         views_used=[names[i] for i in active], views_rejected=rejected,
-        coverage=_coverage([views[i] for i in active], size), std=std_named, tilts_deg=tilts,
+        coverage=coverage_grid([views[i] for i in active], size), std=std_named, tilts_deg=tilts,
         rvecs=list(rv), tvecs=list(tv))
 
 

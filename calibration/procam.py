@@ -3,7 +3,8 @@ projector coordinates, and the camera-projector extrinsics.
 
 Pipeline (per board pose): camera corners (``calibration.detect``) + decoded
 Gray code (``calibration.graycode.decode``) -> projector coordinates of every
-corner by a local homography (``corners_to_projector``). Then:
+corner by a local homography (``calibration.correspondences.pose_correspondences``
+-> a :class:`ProcamPose`). Then:
 
 1. projector intrinsics: ``cv2.calibrateCamera`` on (board corners in mm,
    projector px), principal point free (projectors have lens offsets; it is
@@ -208,3 +209,27 @@ def projector_from_depth(points_color_mm: np.ndarray, projector_px: np.ndarray, 
                                             criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 300, 1e-12))
     model = CameraModel(K, d.ravel(), (w, h), name="projector")
     return model, _T(cv2.Rodrigues(rv[0])[0], tv[0]), float(rms)
+
+
+# --- the rig picture ------------------------------------------------------------------------
+
+def frustum_color(model: CameraModel, T_color_dev: np.ndarray, depth_mm: float) -> np.ndarray:
+    """(4, 3) colour-frame points (mm) where the rays through the image corners of
+    ``model`` (top left, top right, bottom right, bottom left; lens distortion
+    removed) reach ``depth_mm`` along the device's optical axis; ``T_color_dev`` maps
+    the device frame into the colour frame."""
+    w, h = model.size
+    uv = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64)
+    und = cv2.undistortPoints(uv.reshape(-1, 1, 2), model.K, model.dist).reshape(-1, 2)
+    rays = np.column_stack([und, np.ones(4)]) * depth_mm
+    return rays @ T_color_dev[:3, :3].T + T_color_dev[:3, 3]
+
+
+def board_points_color(pose: ProcamPose, camera: CameraModel) -> np.ndarray | None:
+    """(N, 3) the pose's board corners in the colour frame (mm), the board's pose from
+    PnP on its camera corners; None when PnP fails."""
+    ok, r, t = cv2.solvePnP(pose.object_mm.astype(np.float64), pose.camera_px.astype(np.float64), camera.K,
+                            camera.dist)
+    if not ok:
+        return None
+    return pose.object_mm @ cv2.Rodrigues(r)[0].T + t.ravel()

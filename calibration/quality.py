@@ -81,3 +81,19 @@ def project_points(model, P: np.ndarray) -> np.ndarray:
     uv = uv.reshape(-1, 2)
     uv[P[:, 2] <= 0] = np.nan
     return uv
+
+
+def camera_gate_passed(cc) -> bool:
+    """Whether a camera calibration passes its gate: RMS <= ``CAMERA_GATE_RMS_PX`` and
+    corners in at least ``CAMERA_GATE_COVERAGE`` of the coverage grid's cells."""
+    return cc.rms_px <= CAMERA_GATE_RMS_PX and coverage_fraction(cc.coverage) >= CAMERA_GATE_COVERAGE
+
+
+def coverage_fraction(grid: np.ndarray) -> float:
+    """Share of the coverage grid's cells with at least one corner."""
+    return float((np.asarray(grid) > 0).mean())
+
+
+def projector_gate_passed(pc) -> bool:
+    """Whether a camera + projector calibration passes its gate: stereo RMS <= ``PROJECTOR_GATE_STEREO_RMS_PX``."""
+    return pc.stereo_rms_px <= PROJECTOR_GATE_STEREO_RMS_PX

@@ -50,9 +50,12 @@ def place_virtual_board_job(source, out, rig, spec: BoardSpec, poses, k: int, n:
 
 def gray_code_job(source, out, spec: BoardSpec, name: str, settle: int):
     """The Gray code sequence for one board pose, then detection, decoding and the
-    corner correspondences (a generator: progress, cancel between frames)."""
+    corner correspondences (a generator: progress, cancel between frames). Returns
+    ``name``, ``white`` (the white frame), ``det``, ``dec``, ``pose`` (a
+    :class:`~calibration.procam.ProcamPose`) and ``dropped_px`` ((M, 2) camera px of
+    the corners without projector coordinates)."""
     from app.calibrate.capture import capture_sequence
-    from app.calibrate.simulated import procam_pose
+    from calibration.correspondences import pose_correspondences
     from calibration.detect import detect_board
     from calibration.graycode import GrayCodeLayout, decode, patterns
 
@@ -77,11 +80,12 @@ def gray_code_job(source, out, spec: BoardSpec, name: str, settle: int):
                                "the projected area and the camera's view")
     yield Progress(0.95, f"{name}: decoding")
     dec = decode(frames, GrayCodeLayout(size))
-    pose = procam_pose(name, det, dec, spec)
+    corr = pose_correspondences(name, det, dec)
+    pose = corr.pose()
     if len(pose.object_mm) < 6:
         raise CalibrationError(f"{name}: only {len(pose.object_mm)} corners have projector coordinates; "
                                "move the board into the projected area")
-    return {"name": name, "white": white, "det": det, "dec": dec, "pose": pose}
+    return {"name": name, "white": white, "det": det, "dec": dec, "pose": pose, "dropped_px": corr.dropped_px}
 
 
 def area_job(source, out, cal: Calibration):

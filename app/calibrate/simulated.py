@@ -14,15 +14,17 @@ import numpy as np
 
 from app import __version__
 from app.calibrate.capture import capture_sequence, run
+from app.calibrate.records import source_fields
 from app.system.progress import Progress
-from app.sim import RigConfig, VirtualRig, load_surface
+from app.sim import RigConfig, VirtualRig, make_rig
 from app.sim.geometry import make_T, rot_xyz_deg
 from calibration.boards import BoardSpec
 from calibration.calfile import Calibration
 from calibration.camera import calibrate_camera
+from calibration.correspondences import pose_correspondences
 from calibration.detect import Detection, detect_board
-from calibration.graycode import GrayCodeLayout, corners_to_projector, decode, patterns
-from calibration.procam import ProcamPose, calibrate_procam
+from calibration.graycode import GrayCodeLayout, decode, patterns
+from calibration.procam import calibrate_procam
 
 DEFAULT_BOARD = "chess:9x6:18"
 
@@ -78,21 +80,6 @@ def board_poses(rig: VirtualRig, spec: BoardSpec, n: int, seed: int = 0, max_tri
     return poses
 
 
-def procam_pose(name: str, det: Detection, dec, spec: BoardSpec) -> ProcamPose:
-    """One board pose's correspondences: the detected corners and their projector
-    coordinates (local homographies over the decoded Gray code, a window of about
-    0.6 board squares), with the decode and homography figures in ``info``."""
-    spacing = np.median(np.linalg.norm(np.diff(det.image_px.reshape(spec.rows, spec.cols, 2), axis=1), axis=2))
-    hw = max(6, int(round(0.6 * spacing)))
-    cp = corners_to_projector(dec, det.image_px, half_window=hw, min_points=max(20, hw * hw // 4))
-    keep = cp.kept
-    return ProcamPose(name, det.object_mm[keep], det.image_px[keep], cp.proj_px[keep], info={
-        "corners_found": int(len(keep)), "corners_dropped": int((~keep).sum()),
-        "homography_residual_px_median": float(np.nanmedian(cp.residual_px)) if keep.any() else None,
-        "decode_valid_of_lit": round(dec.report["valid_of_lit"], 4),
-        "resolved_bits": dec.report["resolved_bits"]})
-
-
 def simulate_calibration(surface="plane", poses: int = 12, seed: int = 0, scale: float = 1.0,
                          board: str = DEFAULT_BOARD, config: RigConfig | None = None, on_progress=None,
                          rig: VirtualRig | None = None, camera_views: int = 12) -> tuple[Calibration, VirtualRig]:
@@ -107,10 +94,7 @@ def simulate_calibration(surface="plane", poses: int = 12, seed: int = 0, scale:
     """
     t_start = time.perf_counter()
     if rig is None:
-        cfg = config or RigConfig(seed=seed)
-        if scale != 1.0:
-            cfg = cfg.scaled(scale)
-        rig = VirtualRig(load_surface(surface) if isinstance(surface, str) else surface, cfg)
+        rig = make_rig(surface, scale, seed, config=config)
     spec = BoardSpec.parse(board)
     if board == DEFAULT_BOARD:
         # a smaller print where the surface leaves little room (a room corner rises towards
@@ -155,21 +139,14 @@ def simulate_calibration(surface="plane", poses: int = 12, seed: int = 0, scale:
     rig.set_board(None)
     rig.projector.blank()
     cam = calibrate_camera(views, cam_size, name="color")
-    procam_poses = [procam_pose(name, det, dec, spec) for name, det, dec in observations]
+    procam_poses = [pose_correspondences(name, det, dec).pose() for name, det, dec in observations]
     pc = calibrate_procam(procam_poses, cam_size, prj_size, camera=cam.model)
-    src = rig.camera
-    calib = Calibration(
-        camera=cam.model, projector=pc.projector, T_proj_color=pc.T_proj_color, depth=src.depth_model,
-        T_color_depth=src.T_color_depth.copy(), depth_unit_mm=src.depth_unit_mm, device=src.identity.to_json(),
-        reports={"camera": cam.report(), "procam": pc.report(),
-                 "timing_s": {"total": round(time.perf_counter() - t_start, 1),
-                              "decode_median": round(float(np.median(decode_s)), 3) if decode_s else None}},
-        observations={"board": str(spec), "camera_size": list(cam_size), "projector_size": list(prj_size),
-                      "camera_views": [{"name": v.name, "image_px": v.image_px.tolist(), "ids": v.ids.tolist()}
-                                       for v in views],
-                      "procam_poses": [p.to_json() for p in procam_poses],
-                      "source": {"kind": "virtual rig", "surface": rig.surface.name, "seed": rig.config.seed}},
-        app_version=__version__)
+    timing = {"total": round(time.perf_counter() - t_start, 1),
+              "decode_median": round(float(np.median(decode_s)), 3) if decode_s else None}
+    calib = Calibration.for_procam(
+        pc, board=str(spec), poses=procam_poses, camera_report=cam.report(), camera_views=views,
+        source={"kind": "virtual rig", "surface": rig.surface.name, "seed": rig.config.seed},
+        extra_reports={"timing_s": timing}, app_version=__version__, **source_fields(rig.camera))
     return calib, rig
 
 

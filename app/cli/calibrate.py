@@ -63,7 +63,7 @@ def _camera_json(model, rms) -> dict:
 
 def cmd_camera(args) -> int:
     from calibration.boards import BoardSpec
-    from calibration.calfile import Calibration, save_calibration
+    from calibration.calfile import Calibration, device_record, save_calibration
     from calibration.camera import calibrate_camera_images
     from calibration.errors import CalibrationError
 
@@ -78,9 +78,8 @@ def cmd_camera(args) -> int:
     except (CalibrationError, ValueError) as exc:
         return fail(str(exc))
     report = res.report()
-    cal = Calibration(camera=res.model, device={"kind": "images", "name": str(args.images.name), "serial": ""},
-                      reports={"camera": report},
-                      observations={"board": str(spec), "camera_size": list(res.model.size)}, app_version=__version__)
+    cal = Calibration.for_camera(res.model, board=str(spec), report=report,
+                                 device=device_record("images", str(args.images.name)), app_version=__version__)
     save_calibration(cal, args.out)
     out = {"rms_px": res.rms_px, "K": res.model.K.tolist(), "dist": res.model.dist.tolist(),
            "image_size": list(res.model.size), "views_used": len(res.views_used),
@@ -111,89 +110,108 @@ def _procam_json(cal, pc) -> dict:
             "baseline_mm": pc.baseline_mm, "angle_deg": pc.angle_deg, "warnings": pc.warnings}
 
 
-def cmd_procam(args) -> int:
+def _parse_projector(text: str) -> tuple[int, int]:
+    from calibration.errors import CalibrationError
+
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise CalibrationError(f"--projector must be WIDTHxHEIGHT, e.g. 1920x1080, got {text!r}")
+    return w, h
+
+
+def _is_pattern_folder(paths: list[Path], first_pattern: np.ndarray) -> bool:
+    """Whether a pose folder holds the projected patterns themselves (its first image is the first pattern)."""
     import cv2
 
+    if not paths:
+        return False
+    first = cv2.imread(str(paths[0]), cv2.IMREAD_GRAYSCALE)
+    return first is not None and first.shape == first_pattern.shape and np.array_equal(first, first_pattern)
 
-    from calibration.boards import BoardSpec
-    from calibration.calfile import Calibration, load_calibration, save_calibration
-    from calibration.camera import calibrate_camera, read_images
+
+def _procam_poses(args, spec, layout):
+    """Per pose folder: the board in the white image, the decoded Gray code, the
+    corner correspondences. Returns ``(poses, detections, lines, camera size)``."""
+    from calibration.camera import read_images
+    from calibration.correspondences import pose_correspondences
     from calibration.detect import detect_board
     from calibration.errors import CalibrationError
-    from calibration.graycode import GrayCodeLayout, corners_to_projector, decode
-    from calibration.procam import MIN_POSES, ProcamPose, calibrate_procam
+    from calibration.graycode import decode, patterns
+
+    (w, h), step = layout.size, layout.step
+    folders = sorted(p for p in args.captures.iterdir() if p.is_dir())
+    if not folders:
+        raise CalibrationError(f"no pose folders in {args.captures} (one folder per board pose)")
+    first_pattern = patterns((w, h), step)[0]
+    poses, dets, lines = [], [], []
+    cam_size = None
+    for folder in folders:
+        paths = _images_in(folder)
+        if _is_pattern_folder(paths, first_pattern):
+            lines.append(f"{folder.name}: holds the projected patterns themselves, not a capture; skipped")
+            continue
+        if len(paths) != layout.n_images:
+            raise CalibrationError(f"{folder.name}: {len(paths)} images, but a {w}x{h} projector with step "
+                                   f"{step} needs {layout.n_images} (Gray code pairs, white, black)")
+        images, size = read_images(paths)
+        if cam_size is not None and size != cam_size:
+            raise CalibrationError(f"{folder.name}: images are {size[0]}x{size[1]}, earlier poses "
+                                   f"{cam_size[0]}x{cam_size[1]}")
+        cam_size = size
+        det = detect_board(images[-2], spec, name=folder.name)
+        if det is None:
+            lines.append(f"{folder.name}: board {spec} not found in the white image; pose skipped")
+            continue
+        corr = pose_correspondences(folder.name, det,
+                                    decode(images, layout, black_thr=args.black_thr, white_thr=args.white_thr))
+        lines.append(corr.summary())
+        poses.append(corr.pose(full_decode=True))
+        dets.append(det)
+    return poses, dets, lines, cam_size
+
+
+def _given_camera(path: Path | None, cam_size):
+    """The camera model of ``--camera`` (None without), checked against the captures' size."""
+    from calibration.calfile import load_calibration
+    from calibration.errors import CalibrationError
+
+    if path is None:
+        return None
+    camera = load_calibration(path).camera
+    if tuple(camera.size) != tuple(cam_size):
+        raise CalibrationError(f"{path}: camera is {camera.size[0]}x{camera.size[1]}, the captures "
+                               f"are {cam_size[0]}x{cam_size[1]}")
+    return camera
+
+
+def cmd_procam(args) -> int:
+    from calibration.boards import BoardSpec
+    from calibration.calfile import Calibration, device_record, save_calibration
+    from calibration.camera import calibrate_camera
+    from calibration.errors import CalibrationError
+    from calibration.graycode import GrayCodeLayout
+    from calibration.procam import MIN_POSES, calibrate_procam
 
     try:
         spec = BoardSpec.parse(args.board)
-        try:
-            w, h = (int(v) for v in args.projector.lower().split("x"))
-        except ValueError:
-            raise CalibrationError(f"--projector must be WIDTHxHEIGHT, e.g. 1920x1080, got {args.projector!r}")
+        w, h = _parse_projector(args.projector)
         layout = GrayCodeLayout((w, h), args.step)
         if not args.captures.is_dir():
             raise CalibrationError(f"captures folder not found: {args.captures}")
-        folders = sorted(p for p in args.captures.iterdir() if p.is_dir())
-        if not folders:
-            raise CalibrationError(f"no pose folders in {args.captures} (one folder per board pose)")
-        from calibration.graycode import patterns
-
-        first_pattern = patterns((w, h), args.step)[0]
-        poses, dets, lines = [], [], []
-        cam_size = None
-        for folder in folders:
-            paths = _images_in(folder)
-            if paths:
-                first = cv2.imread(str(paths[0]), cv2.IMREAD_GRAYSCALE)
-                if first is not None and first.shape == first_pattern.shape and np.array_equal(first, first_pattern):
-                    lines.append(f"{folder.name}: holds the projected patterns themselves, not a capture; skipped")
-                    continue
-            if len(paths) != layout.n_images:
-                raise CalibrationError(f"{folder.name}: {len(paths)} images, but a {w}x{h} projector with step "
-                                       f"{args.step} needs {layout.n_images} (Gray code pairs, white, black)")
-            images, size = read_images(paths)
-            if cam_size is not None and size != cam_size:
-                raise CalibrationError(f"{folder.name}: images are {size[0]}x{size[1]}, earlier poses "
-                                       f"{cam_size[0]}x{cam_size[1]}")
-            cam_size = size
-            det = detect_board(images[-2], spec, name=folder.name)
-            if det is None:
-                lines.append(f"{folder.name}: board {spec} not found in the white image; pose skipped")
-                continue
-            dec = decode(images, layout, black_thr=args.black_thr, white_thr=args.white_thr)
-            spacing = np.median(np.linalg.norm(np.diff(det.image_px, axis=0), axis=1))
-            hw = max(6, int(round(0.6 * spacing)))
-            cp = corners_to_projector(dec, det.image_px, half_window=hw, min_points=max(20, hw * hw // 4))
-            keep = cp.kept
-            info = {"corners_found": int(len(keep)), "corners_dropped": int((~keep).sum()),
-                    "homography_residual_px_median": float(np.nanmedian(cp.residual_px)) if keep.any() else None,
-                    "homography_residual_px_max": float(np.nanmax(cp.residual_px)) if keep.any() else None,
-                    "decode": dec.report}
-            lines.append(f"{folder.name}: decoded {100 * dec.report['valid_of_lit']:.0f} % of lit pixels "
-                         f"({100 * dec.report['valid_fraction']:.0f} % of the image), "
-                         f"{int(keep.sum())}/{len(keep)} corners with projector coordinates, homography residual "
-                         f"median {info['homography_residual_px_median'] or float('nan'):.3f} px")
-            poses.append(ProcamPose(folder.name, det.object_mm[keep], det.image_px[keep], cp.proj_px[keep], info))
-            dets.append(det)
+        poses, dets, lines, cam_size = _procam_poses(args, spec, layout)
         if len(poses) < MIN_POSES:
             for ln in lines:
                 print(ln, file=sys.stderr)
-        camera = None
-        if args.camera is not None:
-            camera = load_calibration(args.camera).camera
-            if tuple(camera.size) != tuple(cam_size):
-                raise CalibrationError(f"{args.camera}: camera is {camera.size[0]}x{camera.size[1]}, the captures "
-                                       f"are {cam_size[0]}x{cam_size[1]}")
+        camera = _given_camera(args.camera, cam_size)
         pc = calibrate_procam(poses, cam_size, (w, h), camera=camera)
         cam_report = {"source": str(args.camera)} if camera is not None else \
             calibrate_camera(dets, cam_size, reject_outliers=False).report() if len(dets) >= 4 else {}
     except (CalibrationError, ValueError) as exc:
         return fail(str(exc))
 
-    cal = Calibration(camera=pc.camera, projector=pc.projector, T_proj_color=pc.T_proj_color,
-                      device={"kind": "images", "name": args.captures.name, "serial": ""},
-                      reports={"camera": cam_report, "procam": pc.report()},
-                      observations={"board": str(spec), "camera_size": list(cam_size), "projector_size": [w, h],
-                                    "procam_poses": [p.to_json() for p in poses]}, app_version=__version__)
+    cal = Calibration.for_procam(pc, board=str(spec), poses=poses, camera_report=cam_report,
+                                 device=device_record("images", args.captures.name), app_version=__version__)
     save_calibration(cal, args.out)
     out = _procam_json(cal, pc)
     out["out"] = str(args.out)

@@ -533,5 +533,5 @@ def detect_projection_area(source, projector, cal, refiner=None, aspect: float =
     for d in depths:
         surface = refiner.refine(d)
     area = compute_area(cal, footprint, raw, surface, aspect=aspect, warn_mm=warn_mm)
-    cal.projection_area = area.to_json()
+    cal.set_projection_area(area)
     return area

@@ -10,9 +10,9 @@ from PySide6.QtCore import Qt
 from PySide6.QtWidgets import QLabel, QPushButton
 
 from app.calibrate.jobs import area_job, area_without_board_job
+from app.calibrate.overlays import area_outlines_px
 from app.session import Event, Session, StepStatus
 from calibration.calfile import Calibration
-from calibration.quality import project_points
 from ui.controller import DeviceController
 from ui.workers import Worker
 from ui.pages.common import StepPage, adopt_new_toplevels, closed_polyline, image_view, page_layout
@@ -85,17 +85,13 @@ class ProjectionAreaPage(StepPage):
         self.area, self._candidate = area, cal
         self.item.setImage(color[..., ::-1], autoLevels=False, levels=(0, 255))
         self.vb.autoRange(padding=0)
-        self.footprint_curve.setData(*closed_polyline(area.footprint_px))
-        pred = np.asarray(area.report.get("predicted_corners_color_mm", np.full((4, 3), np.nan)), np.float64)
-        uv = project_points(cal.camera, pred)
-        if np.all(np.isfinite(uv)):
-            self.predicted_curve.setData(*closed_polyline(uv))
-        T = area.T_color_plane
-        fp = np.column_stack([area.footprint_plane_mm, np.zeros(4)])
-        self.plane_curve.setData(*closed_polyline(project_points(cal.camera, fp @ T[:3, :3].T + T[:3, 3])))
+        lines = area_outlines_px(area, cal.camera)
+        self.footprint_curve.setData(*closed_polyline(lines["footprint"]))
+        if lines["predicted"] is not None:
+            self.predicted_curve.setData(*closed_polyline(lines["predicted"]))
+        self.plane_curve.setData(*closed_polyline(lines["plane"]))
+        self.rect_curve.setData(*closed_polyline(lines["rect"]))
         W, H = area.size_mm
-        rect = np.array([[0, H, 0], [W, H, 0], [W, 0, 0], [0, 0, 0]], np.float64)
-        self.rect_curve.setData(*closed_polyline(project_points(cal.camera, rect @ T[:3, :3].T + T[:3, 3])))
         cross = ", ".join("-" if not np.isfinite(c) else f"{c:.1f}" for c in area.cross_check_mm)
         rep = area.report
         text = (f"correction area {W:.0f} x {H:.0f} mm; plane fit RMS {rep['plane_fit'].get('rms_mm', float('nan')):.2f}"

@@ -14,7 +14,8 @@ from app.session import Event, Session, StepStatus
 from calibration.boards import BoardSpec
 from calibration.quality import (AUTO_STILL_FRAMES, AUTO_STILL_PX, CAMERA_GATE_COVERAGE,
                                  CAMERA_GATE_RMS_PX, VIRTUAL_CAMERA_POSES,
-                                 camera_advice, is_new_pose, pose_descriptor)
+                                 camera_advice, camera_gate_passed, coverage_fraction, is_new_pose,
+                                 pose_descriptor)
 from ui.controller import DeviceController
 from ui.workers import Worker
 from ui.pages.common import DEFAULT_BOARD, StepPage, adopt_new_toplevels, image_view, page_layout, retire
@@ -212,15 +213,9 @@ class CameraCalibrationPage(StepPage):
         self._enable()
 
     def _show_coverage_of(self, views, w, h) -> None:
-        from calibration.camera import COVERAGE_GRID
+        from calibration.camera import coverage_grid
 
-        gx, gy = COVERAGE_GRID
-        grid = np.zeros((gy, gx))
-        for d in views:
-            cx = np.clip((d.image_px[:, 0] / w * gx).astype(int), 0, gx - 1)
-            cy = np.clip((d.image_px[:, 1] / h * gy).astype(int), 0, gy - 1)
-            np.add.at(grid, (cy, cx), 1)
-        self._show_coverage(grid)
+        self._show_coverage(coverage_grid(views, (w, h)))
 
     def _show_coverage(self, grid: np.ndarray) -> None:
         self.cov_item.setImage(np.asarray(grid, np.float32), autoLevels=False, levels=(0, max(1.0, float(grid.max()))))
@@ -250,8 +245,8 @@ class CameraCalibrationPage(StepPage):
         names = list(cc.per_view_rms_px)
         self.err_bars.setOpts(x=np.arange(len(names)), height=[cc.per_view_rms_px[n] for n in names])
         self.err_plot.getAxis("bottom").setTicks([[(i, n.replace("view ", "")) for i, n in enumerate(names)]])
-        cov = float((cc.coverage > 0).mean())
-        ok = cc.rms_px <= CAMERA_GATE_RMS_PX and cov >= CAMERA_GATE_COVERAGE
+        cov = coverage_fraction(cc.coverage)
+        ok = camera_gate_passed(cc)
         m = cc.model
         text = (f"RMS {cc.rms_px:.3f} px over {len(cc.views_used)} views, coverage {100 * cov:.0f} %; "
                 f"fx {m.fx:.1f}, fy {m.fy:.1f}, cx {m.cx:.1f}, cy {m.cy:.1f} "

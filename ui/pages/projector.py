@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from functools import partial
 
-import cv2
 import numpy as np
 import pyqtgraph as pg
 from PySide6.QtCore import Qt
@@ -12,9 +11,11 @@ from PySide6.QtWidgets import QHBoxLayout, QLabel, QListWidget, QPushButton
 
 from app import __version__
 from app.calibrate.jobs import gray_code_job, place_virtual_board_job, settle_frames
+from app.calibrate.records import source_fields
 from app.session import Event, Session, StepStatus
 from calibration.calfile import Calibration
-from calibration.quality import PROJECTOR_GATE_STEREO_RMS_PX, VIRTUAL_PROJECTOR_POSES
+from calibration.procam import board_points_color, frustum_color
+from calibration.quality import PROJECTOR_GATE_STEREO_RMS_PX, VIRTUAL_PROJECTOR_POSES, projector_gate_passed
 from ui.controller import DeviceController
 from ui.workers import Worker
 from ui.pages.camera import CameraCalibrationPage
@@ -126,13 +127,12 @@ class ProjectorCalibrationPage(StepPage):
             self.dropped_item.setData([], [])
             return
         c = self.captures[row]
-        dec, det, pose = c["dec"], c["det"], c["pose"]
+        dec, pose = c["dec"], c["pose"]
         m = np.where(dec.valid, dec.proj_x, np.nan).astype(np.float32)
         self.map_item.setImage(m, autoLevels=False, levels=(0, float(self.controller.output.size[0] or 1)))
         self.map_vb.autoRange(padding=0)
         self.corners_item.setData(pose.camera_px[:, 0], pose.camera_px[:, 1])
-        kept = {tuple(np.round(q, 3)) for q in pose.camera_px}
-        dropped = np.array([q for q in det.image_px if tuple(np.round(q, 3)) not in kept]).reshape(-1, 2)
+        dropped = c["dropped_px"]
         self.dropped_item.setData(dropped[:, 0], dropped[:, 1])
 
     def drop(self) -> None:
@@ -156,28 +156,15 @@ class ProjectorCalibrationPage(StepPage):
 
     def _calibrated(self, pc) -> None:
         self.result = pc
-        src = self.controller.device.source
+        dev = self.controller.device
         cp = self.camera_page
         cc = cp.result
-        spec = cp.spec()
-        reports = {"procam": pc.report()}
-        if cc is not None:
-            reports["camera"] = cc.report()
-        obs = {"board": str(spec), "camera_size": list(pc.camera.size), "projector_size": list(pc.projector.size),
-               "camera_views": [{"name": v.name, "image_px": v.image_px.tolist(), "ids": v.ids.tolist()}
-                                for v in cp.views],
-               "procam_poses": [c["pose"].to_json() for c in self.captures],
-               "source": {"kind": self.controller.device.choice.describe()}}
-        identity = getattr(src, "identity", None)
-        cal = Calibration(camera=cp.camera_model(), projector=pc.projector, T_proj_color=pc.T_proj_color,
-                          depth=getattr(src, "depth_model", None),
-                          T_color_depth=np.array(getattr(src, "T_color_depth", np.eye(4)), np.float64),
-                          depth_unit_mm=float(getattr(src, "depth_unit_mm", 1.0)),
-                          device=identity.to_json() if identity is not None else {"kind": "unknown", "name": "",
-                                                                                    "serial": ""},
-                          reports=reports, observations=obs, app_version=__version__)
+        cal = Calibration.for_procam(pc, board=str(cp.spec()), poses=[c["pose"] for c in self.captures],
+                                     camera_report=cc.report() if cc is not None else None, camera_views=cp.views,
+                                     source={"kind": dev.choice.describe()}, app_version=__version__,
+                                     **source_fields(dev.source))
         self.session.set_calibration(cal, dirty=True)
-        ok = pc.stereo_rms_px <= PROJECTOR_GATE_STEREO_RMS_PX
+        ok = projector_gate_passed(pc)
         text = (f"camera RMS {pc.camera_rms_px:.3f} px, projector RMS {pc.projector_rms_px:.3f} px, stereo RMS "
                 f"{pc.stereo_rms_px:.3f} px; baseline {pc.baseline_mm:.1f} mm, angle {pc.angle_deg:.1f} deg; "
                 f"projector fx {pc.projector.fx:.1f}, fy {pc.projector.fy:.1f}, cx {pc.projector.cx:.1f}, "
@@ -201,11 +188,7 @@ class ProjectorCalibrationPage(StepPage):
         depth = 600.0
 
         def frustum(model, T_color_dev, colour):
-            w, h = model.size
-            uv = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64)
-            und = cv2.undistortPoints(uv.reshape(-1, 1, 2), model.K, model.dist).reshape(-1, 2)
-            rays = np.column_stack([und, np.ones(4)]) * depth
-            P = rays @ T_color_dev[:3, :3].T + T_color_dev[:3, 3]
+            P = frustum_color(model, T_color_dev, depth)
             o = T_color_dev[:3, 3]
             for q in P:
                 p.plot([o[0], q[0]], [o[2], q[2]], pen=pg.mkPen(colour))
@@ -215,11 +198,8 @@ class ProjectorCalibrationPage(StepPage):
         frustum(pc.camera, np.eye(4), "#40c0ff")
         frustum(pc.projector, np.linalg.inv(pc.T_proj_color), "#ffc040")
         for c in self.captures:
-            pose = c["pose"]
-            ok, r, t = cv2.solvePnP(pose.object_mm.astype(np.float64), pose.camera_px.astype(np.float64),
-                                    pc.camera.K, pc.camera.dist)
-            if ok:
-                P = pose.object_mm @ cv2.Rodrigues(r)[0].T + t.ravel()
+            P = board_points_color(c["pose"], pc.camera)
+            if P is not None:
                 p.plot(P[:, 0], P[:, 2], pen=None, symbol="s", symbolSize=3, symbolBrush="#a0ffa0")
 
     def dispose(self) -> None:
