@@ -13,6 +13,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
+from app.devices.spec import RigSpec
 from calibration.calfile import Calibration
 
 #: the operator's steps, in order: (key, title)
@@ -29,7 +30,6 @@ STEP_KEYS = tuple(k for k, _ in STEPS)
 STATES = ("todo", "active", "ok", "failed", "unavailable")
 
 DEVICE_KINDS = ("sim", "realsense", "bag")
-SIM_SURFACES = ("plane", "wavy", "corner", "floor", "boxes")
 
 
 @dataclass(frozen=True)
@@ -52,15 +52,13 @@ class DeviceChoice:
 
     @classmethod
     def parse(cls, spec: str, surface: str = "wavy") -> "DeviceChoice":
-        """``sim``, ``realsense``, ``realsense:SERIAL`` or ``bag:FILE`` (the ``--rig`` option)."""
-        kind, _, rest = spec.partition(":")
-        if kind == "sim" and not rest:
-            return cls("sim", surface=surface)
-        if kind == "realsense":
-            return cls("realsense", surface=surface, serial=rest)
-        if kind == "bag" and rest:
-            return cls("bag", surface=surface, path=rest)
-        raise ValueError(f"--rig must be sim, realsense, realsense:SERIAL or bag:FILE, got {spec!r}")
+        """``sim``, ``realsense``, ``realsense:SERIAL`` or ``bag:FILE`` (the ``--rig`` option,
+        read by :meth:`app.devices.spec.RigSpec.parse` like every ``--rig``)."""
+        try:
+            rig = RigSpec.parse(spec)
+        except ValueError as exc:
+            raise ValueError(f"--rig must be sim, realsense, realsense:SERIAL or bag:FILE, got {spec!r}") from exc
+        return cls(rig.kind, surface=surface, serial=rig.serial or "", path="" if rig.path is None else str(rig.path))
 
     def spec(self) -> str:
         if self.kind == "sim":
@@ -199,3 +197,12 @@ class Session:
         """A step can be entered when every step before it is passable."""
         i = STEP_KEYS.index(key)
         return all(self.steps[k].passable for k in STEP_KEYS[:i])
+
+
+def mark_steps_from_calibration(session: Session, cal, source: str) -> None:
+    """A calibration loaded from a file carries the results of steps 2-4: mark those
+    steps done ("from FILE"), so the operator can go straight to Live."""
+    session.set_step("camera", StepStatus("ok", f"camera model from {source}"))
+    session.set_step("projector", StepStatus("ok", f"projector model from {source}"))
+    if cal.projection_area is not None:
+        session.set_step("area", StepStatus("ok", f"projection area from {source}"))

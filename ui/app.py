@@ -61,7 +61,7 @@ def build_window(opts, app: QApplication, settings: QSettings | None = None) -> 
     if opts.calib:
         cal = load_calibration(opts.calib)  # CalibrationFileError names the file and field
         session.set_calibration(cal, path=opts.calib, dirty=False)
-        from ui.main_window import mark_steps_from_calibration
+        from app.session import mark_steps_from_calibration
 
         mark_steps_from_calibration(session, cal, Path(opts.calib).name)
         win.offer_live_on_connect(opts.calib, live=opts.live)

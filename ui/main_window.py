@@ -11,7 +11,8 @@ from PySide6.QtGui import QAction, QColor, QKeySequence
 from PySide6.QtWidgets import (QFileDialog, QHBoxLayout, QLabel, QListWidget, QListWidgetItem, QMainWindow,
                                QMessageBox, QPushButton, QStackedWidget, QVBoxLayout, QWidget)
 
-from app.session import STEPS, DeviceChoice, Event, Session, StepStatus
+from app.rigs.match import describe_device, device_mismatch
+from app.session import STEPS, DeviceChoice, Event, Session, StepStatus, mark_steps_from_calibration
 from calibration.calfile import CalibrationFileError, load_calibration, save_calibration
 from ui.controller import DeviceController
 from ui.pages.devices import DevicesPage
@@ -161,8 +162,8 @@ class MainWindow(QMainWindow):
         m.addSeparator()
         m.addAction(self.quit_action)
         p = self.menuBar().addMenu("&Projector")
-        for label, fn in (("Open projector window", self.devices_page._open_projector),
-                          ("Test pattern", self.devices_page._test_pattern),
+        for label, fn in (("Open projector window", self.devices_page.open_projector_window),
+                          ("Test pattern", self.devices_page.show_test_pattern),
                           ("Blank", self.controller.blank_projector)):
             a = QAction(label, self)
             a.triggered.connect(fn)
@@ -462,39 +463,6 @@ def close_graphics_views(root: QWidget) -> None:
     for view in root.findChildren(pg.GraphicsView):
         if not getattr(view, "closed", False):
             view.close()
-
-
-def mark_steps_from_calibration(session: Session, cal, source: str) -> None:
-    """A calibration loaded from a file carries the results of steps 2-4: mark those
-    steps done ("from FILE"), so the operator can go straight to Live."""
-    session.set_step("camera", StepStatus("ok", f"camera model from {source}"))
-    session.set_step("projector", StepStatus("ok", f"projector model from {source}"))
-    if cal.projection_area is not None:
-        session.set_step("area", StepStatus("ok", f"projection area from {source}"))
-
-
-def describe_device(d: dict) -> str:
-    """``name serial S`` of a calibration's ``device`` record (or a DeviceIdentity's to_json)."""
-    name = str(d.get("name") or d.get("kind") or "unknown device")
-    serial = str(d.get("serial") or "")
-    return f"{name}, serial {serial}" if serial else f"{name}, no serial recorded"
-
-
-def device_mismatch(cal_device: dict, identity) -> str:
-    """Why a calibration does not belong to the connected device ("" when it does: the
-    serials are equal and not empty). The message names both devices."""
-    cal_device = cal_device or {}
-    if identity is None:
-        return f"the connected device does not say which it is (the calibration is for {describe_device(cal_device)})"
-    here = identity.to_json() if hasattr(identity, "to_json") else dict(identity)
-    serial = str(cal_device.get("serial") or "")
-    if not serial:
-        return (f"the calibration does not record which device it was made with; the connected device is "
-                f"{describe_device(here)}")
-    if serial != str(here.get("serial") or ""):
-        return (f"it was made with {describe_device(cal_device)} and the connected device is "
-                f"{describe_device(here)}")
-    return ""
 
 
 def device_from_settings(settings: QSettings) -> DeviceChoice | None:

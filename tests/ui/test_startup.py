@@ -10,7 +10,7 @@ from PySide6.QtWidgets import QApplication
 
 from calibration.calfile import calibration_from_json, save_calibration
 from ui.app import build_window
-from ui.main_window import device_mismatch
+from app.rigs.match import device_mismatch
 
 SCALE = 0.25
 

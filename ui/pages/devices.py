@@ -16,7 +16,8 @@ from PySide6.QtGui import QGuiApplication
 from PySide6.QtWidgets import (QComboBox, QFileDialog, QFormLayout, QGroupBox, QHBoxLayout, QLabel, QLineEdit,
                                QPushButton, QSplitter, QVBoxLayout, QWidget)
 
-from app.session import SIM_SURFACES, DeviceChoice, Event, Session
+from app.session import DeviceChoice, Event, Session
+from app.sim import BUILTIN_NAMES
 from ui.controller import DeviceController
 from app.rigs.choice import list_realsense
 from app.live.views import CAMERA_VIEW_MAX_W, DEPTH_VIEW_MAX_W, depth_view, shrink
@@ -111,7 +112,7 @@ class DevicesPage(QWidget):
             self.kind.addItem(label, k)
         self.surface = QComboBox()
         self.surface.setEditable(True)
-        self.surface.addItems(SIM_SURFACES)
+        self.surface.addItems(BUILTIN_NAMES)
         self.surface_file = QPushButton("Height map ...")
         self.serial = QComboBox()
         self.serial_refresh = QPushButton("Refresh")
@@ -194,9 +195,9 @@ class DevicesPage(QWidget):
         self.bag_browse.clicked.connect(self._browse_bag)
         self.screen.currentIndexChanged.connect(self._screen_edited)
         self.connect_button.clicked.connect(self.connect_device)
-        self.open_projector.clicked.connect(self._open_projector)
+        self.open_projector.clicked.connect(self.open_projector_window)
         self.put_back.clicked.connect(self._put_back)
-        self.test_pattern.clicked.connect(self._test_pattern)
+        self.test_pattern.clicked.connect(self.show_test_pattern)
         self.blank.clicked.connect(controller.blank_projector)
         # --- model -> view ---
         self._unsubscribe = session.subscribe(self._model_changed)
@@ -362,16 +363,16 @@ class DevicesPage(QWidget):
         if fs is not None:
             self.preview.show_frames(fs, prepared)
 
-    def _open_projector(self) -> None:
+    def open_projector_window(self) -> None:
         if not self.controller.open_projector():
             self.projector_status.setText("choose a projector screen first")
             return
         w, h = self.controller.window.size
         self.projector_status.setText(f"projector window fullscreen on {self.session.projector_screen} ({w}x{h} px)")
 
-    def _test_pattern(self) -> None:
+    def show_test_pattern(self) -> None:
         if not self.controller.window.is_open() and self.session.projector_screen:
-            self._open_projector()
+            self.open_projector_window()
         try:
             w, h = self.controller.show_test_pattern()
         except RuntimeError as exc:
