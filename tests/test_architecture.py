@@ -1,4 +1,6 @@
-"""The dependency direction of ../shared/DESIGN.md, checked on the source and at run time."""
+"""What import-linter (the contracts in pyproject.toml, run by ``lint-imports``) cannot say:
+what loads at run time, that ``ui/`` holds only Qt code, and that no module reaches into
+another module's private names."""
 
 import ast
 import subprocess
@@ -6,13 +8,25 @@ import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-
-
+PACKAGES = ("calibration", "app", "ui")
 QT = ("PySide6", "PyQt5", "PyQt6", "shiboken6", "pyqtgraph")
+#: modules of ui/ that may be Qt-free: the entry point, which must start headless commands without Qt
+UI_QT_FREE = {"ui/__init__.py", "ui/launcher.py", "ui/pages/__init__.py"}
 
 
-def _imports(path):
-    tree = ast.parse(path.read_text(), filename=str(path))
+def _module_name(path: Path) -> str:
+    parts = path.relative_to(REPO).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _sources():
+    for pkg in PACKAGES:
+        files = sorted((REPO / pkg).rglob("*.py"))
+        assert files, f"no sources found in {pkg}/"
+        yield from files
+
+
+def _top_imports(tree):
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             for a in node.names:
@@ -21,30 +35,74 @@ def _imports(path):
             yield node.module.split(".")[0]
 
 
-def _package_imports(pkg):
-    files = sorted((REPO / pkg).rglob("*.py"))
-    assert files, f"no sources found in {pkg}/"
-    return {str(f.relative_to(REPO)): set(_imports(f)) for f in files}
+def test_every_ui_module_is_qt_code():
+    """Qt-free logic lives in the core (app/, calibration/), where it is tested without a display."""
+    qt_free = []
+    for f in _sources():
+        rel = str(f.relative_to(REPO))
+        if not rel.startswith("ui/") or rel in UI_QT_FREE:
+            continue
+        if not set(_top_imports(ast.parse(f.read_text()))) & set(QT):
+            qt_free.append(rel)
+    assert not qt_free, f"Qt-free modules in ui/ (move them to the core): {qt_free}"
 
 
-def test_calibration_imports_no_app_ui_or_qt():
-    for f, mods in _package_imports("calibration").items():
-        bad = mods & {"app", "ui", *QT}
-        assert not bad, f"{f} imports {bad}"
+def _private_defs(tree) -> set[str]:
+    """The private names a module defines: functions, classes, module names, attributes it sets."""
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            names.add(node.name)
+        elif isinstance(node, ast.Attribute) and isinstance(node.ctx, ast.Store):
+            names.add(node.attr)
+        elif isinstance(node, ast.Name) and isinstance(node.ctx, ast.Store):
+            names.add(node.id)
+        elif isinstance(node, ast.arg):
+            names.add(node.arg)
+        elif isinstance(node, ast.keyword) and node.arg:
+            names.add(node.arg)
+    return {n for n in names if n.startswith("_") and not n.startswith("__")}
 
 
-def test_app_imports_no_ui_or_qt():
-    for f, mods in _package_imports("app").items():
-        bad = mods & {"ui", *QT}
-        assert not bad, f"{f} imports {bad}"
+def _private_uses(path: Path, ours: dict[str, set[str]]) -> list[str]:
+    """Private names of another of our modules used here: ``from other import _name``, and
+    ``obj._name`` (``obj`` not ``self`` or ``cls``) where ``_name`` is defined by another of our
+    modules and not by this one (a private attribute of a third-party object is not ours to police)."""
+    me = _module_name(path)
+    tree = ast.parse(path.read_text())
+    mine = _private_defs(tree)
+    elsewhere = set().union(*(names for mod, names in ours.items() if mod != me)) - mine
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0 \
+                and node.module.split(".")[0] in PACKAGES and node.module != me:
+            found += [f"from {node.module} import {a.name}" for a in node.names
+                      if a.name.startswith("_") and not a.name.startswith("__")]
+        elif isinstance(node, ast.Attribute) and node.attr in elsewhere \
+                and not (isinstance(node.value, ast.Name) and node.value.id in ("self", "cls")):
+            found.append(f"line {node.lineno}: {ast.unparse(node)}")
+    return found
 
 
-def test_pyrealsense2_only_in_the_realsense_package():
-    allowed = "app/devices/realsense/"
-    for pkg in ("app", "calibration", "ui"):
-        for f, mods in _package_imports(pkg).items():
-            if "pyrealsense2" in mods:
-                assert f.startswith(allowed), f"{f} imports pyrealsense2; only {allowed} may"
+def _our_private_defs() -> dict[str, set[str]]:
+    return {_module_name(f): _private_defs(ast.parse(f.read_text())) for f in _sources()}
+
+
+def test_no_module_uses_another_modules_private_names():
+    ours = _our_private_defs()
+    bad = {str(f.relative_to(REPO)): u for f in _sources() if (u := _private_uses(f, ours))}
+    assert not bad, f"private names used across modules: {bad}"
+
+
+def test_the_private_name_check_finds_a_use():
+    """The check above can fail: both forms are found in a module made to have them."""
+    f = REPO / "app" / "_probe_private_use.py"
+    try:
+        f.write_text("import app.sim.rig as r\nfrom app.live.pipeline import _x\n\n\ndef g(s):\n    return s._lock\n")
+        ours = {"app.other": {"_lock"}}
+        assert _private_uses(f, ours) == ["from app.live.pipeline import _x", "line 6: s._lock"]
+    finally:
+        f.unlink()
 
 
 def test_pyrealsense2_loads_with_libusb_from_the_wheel():
@@ -54,6 +112,7 @@ def test_pyrealsense2_loads_with_libusb_from_the_wheel():
 
 
 def test_core_loads_without_qt_at_run_time():
+    """Lazy imports (importlib, imports inside functions) are outside what import-linter sees."""
     code = ("import sys, app, app.cli.main, app.sim, app.devices, app.devices.realsense, calibration, "
             "calibration.models, calibration.boards; "
             "bad = [m for m in sys.modules if m.split('.')[0] in %r or m == 'pyrealsense2']; "

@@ -219,7 +219,7 @@ def _live_run(win, spin, seconds: float, watch: bool, threads: bool = False) -> 
     if s.calibration is None:
         from app.sim import VirtualRig
         from app.surface.area import detect_projection_area
-        from ui.main_window import mark_steps_from_calibration
+        from app.session import mark_steps_from_calibration
 
         twin = win.controller.device.rig
         ref = VirtualRig(twin.surface, twin.config)

@@ -8,13 +8,13 @@ import sys
 import cv2
 import numpy as np
 
-from app.sim import RigConfig, VirtualRig
+from app.sim import make_rig
 from app.sim.geometry import make_T, rot_xyz_deg
 from app.viz import depth_false_colour, grid_pattern
 
 
 def panel(surface, board=None):
-    rig = VirtualRig(surface, RigConfig(seed=1))
+    rig = make_rig(surface, seed=1)
     if board:
         rig.place_board(board, make_T(rot_xyz_deg(180 + 25, 10, 5), [-100.0, 60.0, 110.0]))
     w, h = rig.projector.size

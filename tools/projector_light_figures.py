@@ -29,7 +29,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from app.sim import RigConfig, VirtualRig  # noqa: E402
+from app.sim import make_rig  # noqa: E402
 
 
 def content(size, variant: int) -> np.ndarray:
@@ -64,7 +64,7 @@ def stats(depth_mm: np.ndarray, truth: np.ndarray, roi: np.ndarray) -> dict:
 
 
 def run(scale: float = 0.5, frames: int = 24, seed: int = 3, window: int = 8, k: int = 4) -> dict:
-    rig = VirtualRig("wavy", RigConfig(seed=seed).scaled(scale))
+    rig = make_rig("wavy", scale, seed)
     unit = rig.config.depth_unit_mm
     truth = rig.truth.depth_mm()
     roi = rig.truth.depth_valid() & (rig._depth_geom["proj_gain"] > 0)

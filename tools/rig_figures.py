@@ -4,7 +4,6 @@ Run: .venv/bin/python tools/rig_figures.py
 """
 
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -13,10 +12,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "sim"))
 
 import test_physics as tp  # noqa: E402  (the tests' own independent expectations)
 
-from app.sim import RigConfig, VirtualRig  # noqa: E402
+from app.sim import VirtualRig, make_rig  # noqa: E402
 
-cfg = replace(RigConfig().scaled(0.5).noise_free(), depth_unit_mm=0.02)
-rig = VirtualRig("plane", cfg)
+rig = make_rig("plane", 0.5, noise_free=True, depth_unit_mm=0.02)
+cfg = rig.config
 depth = rig.render_depth() * cfg.depth_unit_mm
 exact = rig.truth.depth_mm()
 v = depth > 0

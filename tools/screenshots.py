@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
 
     page.connect_device()
     spin_until(lambda: page.preview.frames_shown >= 2)
-    page._test_pattern()
+    page.show_test_pattern()
     n = page.preview.frames_shown
     spin_until(lambda: page.preview.frames_shown >= n + 4)  # the grid is in the camera's view now
     args.out.mkdir(parents=True, exist_ok=True)

@@ -42,7 +42,7 @@ def run_demo(out: Path, surface: str = "wavy", seconds: float = 3.0, scale: floa
     from app.accuracy.evaluate import evaluate, fig7_plot
     from app.io import atomic_write_json, atomic_write_png
     from app.live.pipeline import LivePipeline
-    from app.sim import RigConfig, VirtualRig, load_surface
+    from app.sim import VirtualRig, load_surface, rig_config
     from app.surface.area import detect_projection_area
     from app.surface.refine import DepthRefiner
     from app.viz import depth_false_colour
@@ -52,9 +52,7 @@ def run_demo(out: Path, surface: str = "wavy", seconds: float = 3.0, scale: floa
     t0 = time.perf_counter()
     out = Path(out)
     surf = load_surface(surface)
-    cfg = RigConfig(seed=0)
-    if scale != 1.0:
-        cfg = cfg.scaled(scale)
+    cfg = rig_config(scale, seed=0)
     cal = None
     cal_source = "truth"
     cal_note = "the rig's exact calibration (--truth-calibration)"

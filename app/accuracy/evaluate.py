@@ -157,14 +157,14 @@ def evaluate(cal, surface, method: str = "geometric", points: int = 40, seed: in
         surface: a :class:`app.sim.Surface` or a built-in name.
         config: the rig's :class:`app.sim.RigConfig` (default: full resolution, ``seed``).
     """
-    from app.sim import RigConfig, VirtualRig
+    from app.sim import make_rig
     from app.surface.area import DEFAULT_ASPECT, detect_projection_area
     from app.surface.refine import DepthRefiner
 
     t0 = time.perf_counter()
     say = progress or (lambda msg: None)
-    cfg = config or RigConfig(seed=seed)
-    rig = VirtualRig(surface, cfg)
+    rig = make_rig(surface, seed=seed, config=config)
+    cfg = rig.config
     if tuple(cal.projector.size) != tuple(rig.projector.size):
         raise ValueError(f"the calibration's projector is {cal.projector.size[0]}x{cal.projector.size[1]} px but the "
                          f"virtual rig's is {rig.projector.size[0]}x{rig.projector.size[1]}")

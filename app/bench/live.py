@@ -137,7 +137,7 @@ def run_bench(frames: int = 10000, surface: str = "wavy", method: str = "geometr
               threads: int | None = None, crop_depth: bool = True, progress=None,
               live_frames: int | None = None) -> dict:
     from app.content import Symbol, SymbolScene
-    from app.sim import RigConfig, VirtualRig
+    from app.sim import make_rig
     from app.surface.area import detect_projection_area
     from app.surface.refine import DepthRefiner
     from app.warp import ContentGrid, make_warper, pick_step
@@ -148,7 +148,7 @@ def run_bench(frames: int = 10000, surface: str = "wavy", method: str = "geometr
     if threads is not None:
         cv2.setNumThreads(int(threads))
     say("setting up the virtual rig (full resolution) and the projection area ...")
-    rig = VirtualRig(surface, RigConfig(seed=0))
+    rig = make_rig(surface, seed=0)
     cal = rig.truth.calibration()
     refiner = DepthRefiner(mode="default")
     area = detect_projection_area(rig.camera, rig.projector, cal, refiner=refiner)

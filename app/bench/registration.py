@@ -19,20 +19,20 @@ def run_bench(frames: int = 15) -> dict:
     from app.devices.realsense._loader import load_pyrealsense2
     from app.devices.realsense.record import export_rig_recording
     from app.devices.realsense.source import RealSenseSource
-    from app.sim import RigConfig, VirtualRig
+    from app.sim import make_rig
 
     rs = load_pyrealsense2()
     with tempfile.TemporaryDirectory() as tmp:
         bag = Path(tmp) / "align.db3"
-        rig = VirtualRig("wavy", RigConfig())
+        rig = make_rig("wavy")
         export_rig_recording(rig, bag, frames)
         src = RealSenseSource(bag=bag, real_time=False)
         reg = DepthRegistration(src.depth_model, src.color_model, src.T_color_depth)
         align = rs.align(rs.stream.color)
         t_rs, t_own, agree = [], [], []
         for _ in range(frames):
-            ok, fs = src._pipe.try_wait_for_frames(2000)
-            if not ok:
+            fs = src.raw_frameset(2.0)
+            if fs is None:
                 break
             fs.keep()
             t0 = time.perf_counter()

@@ -7,9 +7,8 @@ import time
 
 import numpy as np
 
-from app.sim.config import RigConfig
 from app.sim.geometry import make_T, rot_xyz_deg
-from app.sim.rig import VirtualRig
+from app.sim.rig import make_rig
 
 
 def _median_ms(fn, n: int) -> float:
@@ -22,18 +21,15 @@ def _median_ms(fn, n: int) -> float:
 
 
 def run_bench(surface: str = "wavy", frames: int = 15, scale: float = 1.0) -> dict:
-    cfg = RigConfig()
-    if scale != 1.0:
-        cfg = cfg.scaled(scale)
     t0 = time.perf_counter()
-    rig = VirtualRig(surface, cfg)
-    rig._surface_color()
+    rig = make_rig(surface, scale)
+    rig.surface_color()
     t_surface = time.perf_counter() - t0
     t0 = time.perf_counter()
-    rig._build_color_geometry()
+    rig.build_color_geometry()
     t_color_geom = time.perf_counter() - t0
     t0 = time.perf_counter()
-    rig._build_depth_geometry()
+    rig.build_depth_geometry()
     t_depth_geom = time.perf_counter() - t0
     w, h = rig.projector.size
     x = np.arange(w)
@@ -57,8 +53,8 @@ def run_bench(surface: str = "wavy", frames: int = 15, scale: float = 1.0) -> di
     # a new board pose: the cost of each pose in a simulated calibration
     t0 = time.perf_counter()
     rig.place_board("chess:9x6:25", make_T(rot_xyz_deg(200, 10, 5), [-100.0, 60.0, 80.0]))
-    rig._build_color_geometry()
-    rig._build_depth_geometry()
+    rig.build_color_geometry()
+    rig.build_depth_geometry()
     t_pose = time.perf_counter() - t0
     cw, ch = rig.config.color.size
     dw, dh = rig.config.depth.size

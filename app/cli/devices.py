@@ -102,7 +102,7 @@ def cmd_record(args) -> int:
 
 def _record_sim(args) -> int:
     from app.devices.realsense.record import export_rig_recording
-    from app.sim import RigConfig, VirtualRig, load_surface
+    from app.sim import load_surface, make_rig
     from app.viz import grid_pattern
 
     try:
@@ -111,13 +111,10 @@ def _record_sim(args) -> int:
         return fail(str(exc))
     if args.scale <= 0:
         return fail("--scale must be positive")
-    cfg = RigConfig(seed=args.seed)
-    if args.scale != 1.0:
-        cfg = cfg.scaled(args.scale)
-    rig = VirtualRig(surface, cfg)
+    rig = make_rig(surface, args.scale, args.seed)
     w, h = rig.projector.size
     rig.projector.show(grid_pattern((w, h), step_px=max(8, round(60 * w / 1920)), thickness=max(1, round(3 * w / 1920))))
-    n = max(1, round(args.seconds * cfg.fps))
+    n = max(1, round(args.seconds * rig.config.fps))
     print(f"recording {n} frames of the virtual rig ({surface.name}) to {args.out} ...", file=sys.stderr)
     export_rig_recording(rig, args.out, n, overwrite=args.overwrite, paced=True)
     print(args.out)

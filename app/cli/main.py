@@ -61,7 +61,7 @@ def cmd_sim_render(args) -> int:
     import cv2
 
     from app.io import atomic_write_json, atomic_write_png, check_writable
-    from app.sim import RigConfig, VirtualRig, load_surface
+    from app.sim import load_surface, make_rig
     from app.sim.geometry import make_T, rot_xyz_deg
     from app.viz import depth_false_colour, grid_pattern
 
@@ -75,12 +75,7 @@ def cmd_sim_render(args) -> int:
         check_writable([out / n for n in names], args.overwrite)
     except FileExistsError as exc:
         return fail(str(exc))
-    cfg = RigConfig(seed=args.seed)
-    if args.scale != 1.0:
-        cfg = cfg.scaled(args.scale)
-    if args.noise_free:
-        cfg = cfg.noise_free()
-    rig = VirtualRig(surface, cfg)
+    rig = make_rig(surface, args.scale, args.seed, noise_free=args.noise_free)
     w, h = rig.projector.size
     if args.projector_image is not None:
         img = cv2.imread(str(args.projector_image), cv2.IMREAD_COLOR)

@@ -21,8 +21,6 @@ from pathlib import Path
 
 import numpy as np
 
-SURFACES = ("plane", "wavy", "corner", "floor", "boxes")
-
 
 def methods(size: tuple[int, int], K: np.ndarray | None, with_librealsense: bool = True) -> dict:
     """name -> factory of a fresh refiner (an object with refine() and reset())."""
@@ -63,15 +61,10 @@ def score(out: np.ndarray, inp: np.ndarray, ref: np.ndarray, ref_valid: np.ndarr
 
 def rig_frames(surface: str, n: int, scale: float = 1.0, seed: int = 0, holes: float = 0.02):
     """(frames (n, h, w) float32 mm, truth mm, truth-valid mask, K) from the virtual rig."""
-    from dataclasses import replace
+    from app.sim import DepthNoise, make_rig
 
-    from app.sim import RigConfig, VirtualRig
-
-    cfg = RigConfig(seed=seed)
-    cfg = replace(cfg, depth_noise=replace(cfg.depth_noise, holes=holes))
-    if scale != 1.0:
-        cfg = cfg.scaled(scale)
-    rig = VirtualRig(surface, cfg)
+    rig = make_rig(surface, scale, seed, depth_noise=DepthNoise(holes=holes))
+    cfg = rig.config
     unit = np.float32(cfg.depth_unit_mm)
     frames = np.stack([rig.render_depth().astype(np.float32) * unit for _ in range(n)])
     truth = rig.truth.depth_mm()
@@ -97,10 +90,13 @@ def run_sequence(make, frames: np.ndarray, ref: np.ndarray, ref_valid: np.ndarra
     return res
 
 
-def bench_rig(surfaces=SURFACES, n: int = 10, scale: float = 1.0, seed: int = 0, holes: float = 0.02,
+def bench_rig(surfaces=None, n: int = 10, scale: float = 1.0, seed: int = 0, holes: float = 0.02,
               with_librealsense: bool = True, only: list[str] | None = None) -> dict:
+    """Every method on the virtual rig's ``surfaces`` (default: every built-in one)."""
+    from app.sim import BUILTIN_NAMES
+
     res = {}
-    for s in surfaces:
+    for s in BUILTIN_NAMES if surfaces is None else surfaces:
         frames, truth, tv, K = rig_frames(s, n, scale, seed, holes)
         h, w = truth.shape
         ms = methods((w, h), K, with_librealsense)
@@ -230,7 +226,7 @@ def print_table(rig: dict, cg: dict | None, file=sys.stdout) -> None:
 
 def register(sub) -> None:
     p = sub.add_parser("bench-refine", help="depth refinement: error vs ground truth and time, side by side")
-    p.add_argument("--surfaces", default=",".join(SURFACES), help="comma-separated rig surfaces")
+    p.add_argument("--surfaces", default=None, help="comma-separated rig surfaces (default: every built-in one)")
     p.add_argument("--frames", type=int, default=10, help="frames per sequence (temporal filters settle)")
     p.add_argument("--scale", type=float, default=1.0, help="rig resolution factor (1 = 848x480 depth)")
     p.add_argument("--holes", type=float, default=0.02, help="fraction of blob-shaped depth holes in the rig")
@@ -243,10 +239,13 @@ def register(sub) -> None:
 
 
 def dispatch(args) -> int:
-    surfaces = [s.strip() for s in args.surfaces.split(",") if s.strip()]
-    bad = [s for s in surfaces if s not in SURFACES]
+    from app.sim import BUILTIN_NAMES
+
+    surfaces = list(BUILTIN_NAMES) if args.surfaces is None else [
+        s.strip() for s in args.surfaces.split(",") if s.strip()]
+    bad = [s for s in surfaces if s not in BUILTIN_NAMES]
     if bad:
-        print(f"omnisurface: error: unknown surface(s) {', '.join(bad)}; choose from {', '.join(SURFACES)}",
+        print(f"omnisurface: error: unknown surface(s) {', '.join(bad)}; choose from {', '.join(BUILTIN_NAMES)}",
               file=sys.stderr)
         return 2
     if args.frames < 1:

@@ -66,11 +66,9 @@ def dispatch(args) -> int:
 
 
 def _rig_config(args, cal):
-    from app.sim import RigConfig
+    from app.sim import rig_config
 
-    cfg = RigConfig(seed=args.seed)
-    if args.scale != 1.0:
-        cfg = cfg.scaled(args.scale)
+    cfg = rig_config(args.scale, args.seed)
     if tuple(cal.projector.size) != tuple(cfg.projector.size):
         raise ValueError(f"the calibration's projector is {cal.projector.size[0]}x{cal.projector.size[1]} px, the "
                          f"virtual rig's at --scale {args.scale:g} is {cfg.projector.size[0]}x{cfg.projector.size[1]}"
@@ -92,12 +90,9 @@ def cmd_evaluate(args) -> int:
     except ValueError as exc:
         return fail(str(exc))
     if args.truth_calibration:
-        from app.sim import RigConfig, VirtualRig
+        from app.sim import make_rig
 
-        cfg = RigConfig(seed=args.seed)
-        if args.scale != 1.0:
-            cfg = cfg.scaled(args.scale)
-        cal = VirtualRig(surface, cfg).truth.calibration()
+        cal = make_rig(surface, args.scale, args.seed).truth.calibration()
     else:
         try:
             cal = load_calibration(args.calib)

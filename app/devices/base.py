@@ -88,3 +88,15 @@ class ProjectorOutput(Protocol):
     def show(self, image: np.ndarray) -> None:
         """Show ``image`` ((H, W) grey or (H, W, 3) BGR uint8, exactly ``size``) from now on."""
         ...
+
+
+def check_projector_frame(image, size: tuple[int, int]) -> np.ndarray:
+    """``image`` as an array, if it is what :meth:`ProjectorOutput.show` takes: (H, W) grey
+    or (H, W, 3) BGR, uint8, exactly ``size`` = (width, height); else ``ValueError``."""
+    img = np.asarray(image)
+    w, h = size
+    if img.dtype != np.uint8 or img.ndim not in (2, 3) or img.shape[:2] != (h, w) or (
+            img.ndim == 3 and img.shape[2] != 3):
+        raise ValueError(f"projector image must be uint8 of shape ({h}, {w}) or ({h}, {w}, 3), "
+                         f"got {img.dtype} {img.shape}")
+    return img

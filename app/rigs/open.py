@@ -10,35 +10,9 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import dataclass
-from pathlib import Path
 
 from app.devices.base import DeviceIdentity, FrameSource, ProjectorOutput
-
-RIG_HELP = "sim (the virtual rig), realsense[:SERIAL] (a camera) or bag:FILE (a .db3/.bag recording)"
-
-
-@dataclass(frozen=True)
-class RigSpec:
-    kind: str                 # "sim" | "realsense" | "bag"
-    serial: str | None = None
-    path: Path | None = None
-
-    @classmethod
-    def parse(cls, spec: str) -> "RigSpec":
-        s = str(spec).strip()
-        if s == "sim":
-            return cls("sim")
-        if s == "realsense" or s.startswith("realsense:"):
-            serial = s.partition(":")[2].strip() or None
-            if s.startswith("realsense:") and not serial:
-                raise ValueError("--rig realsense:SERIAL needs a serial number after the colon")
-            return cls("realsense", serial=serial)
-        if s.startswith("bag:"):
-            p = s[4:].strip()
-            if not p:
-                raise ValueError("--rig bag:FILE needs a recording file after the colon")
-            return cls("bag", path=Path(p))
-        raise ValueError(f"unknown rig {spec!r}; use {RIG_HELP}")
+from app.devices.spec import RIG_HELP, RigSpec
 
 
 @dataclass
@@ -114,12 +88,9 @@ def resilient_camera(src, streams=None):
 
 
 def _open_sim(surface, scale, seed, sim_config, message, fell_back=False) -> OpenedRig:
-    from app.sim import RigConfig, VirtualRig, load_surface
+    from app.sim import make_rig
 
-    cfg = sim_config or RigConfig(seed=seed)
-    if scale != 1.0:
-        cfg = cfg.scaled(scale)
-    rig = VirtualRig(load_surface(surface) if isinstance(surface, str) else surface, cfg)
+    rig = make_rig(surface, scale, seed, config=sim_config)
     return OpenedRig(rig.camera, rig.projector, "sim", message, rig=rig, fell_back=fell_back)
 
 

@@ -16,18 +16,18 @@ resample of the projector image plus noise.
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
-from app.devices.base import DeviceIdentity, FrameSet
+from app.devices.base import DeviceIdentity, FrameSet, check_projector_frame
 from app.sim.board import SimBoard
 from app.sim.config import RigConfig
 from app.sim.geometry import apply_T, invert_T
 from app.sim.optics import pad_linear, upsample_bilinear
 from app.sim.raycast import cast_plane_rect, cast_surface, segment_blocked
-from app.sim.surfaces import Surface, builtin
+from app.sim.surfaces import Surface, builtin, load_surface
 from calibration.boards import BoardSpec
 
 ROWS_PER_CHUNK = 96
@@ -128,7 +128,7 @@ class VirtualRig:
             self._color_rays_world = self.config.color.rays_grid(self.config.supersample) @ R.T
         return self._color_rays_world
 
-    def _surface_color(self) -> tuple[np.ndarray, np.ndarray]:
+    def surface_color(self) -> tuple[np.ndarray, np.ndarray]:
         """Surface-only geometry of every colour sub-sample ray (cached per rig):
         the hit distance ``t`` and whether the hit is in the surface's own shadow
         from the projector.
@@ -232,7 +232,7 @@ class VirtualRig:
         o = cfg.T_world_color[:3, 3]
         hs, ws = self._color_rays().shape[:2]
         rays = self._color_rays()
-        t_surf, shadow_surf = self._surface_color()
+        t_surf, shadow_surf = self.surface_color()
         t_surf, shadow_surf = t_surf.reshape(hs, ws), shadow_surf.reshape(hs, ws)
         T_proj_world = invert_T(cfg.T_world_proj)
         c_proj = cfg.T_world_proj[:3, 3]
@@ -287,7 +287,7 @@ class VirtualRig:
         o = cfg.T_world_color[:3, 3]
         hs, ws = self._color_rays().shape[:2]
         rays = self._color_rays()
-        t_surf = self._surface_color()[0].reshape(hs, ws)
+        t_surf = self.surface_color()[0].reshape(hs, ws)
         b = self.board
         T_proj_world = invert_T(cfg.T_world_proj)
         c_proj = cfg.T_world_proj[:3, 3]
@@ -334,7 +334,7 @@ class VirtualRig:
             g["gain"][(slice(None),) + sub] = gain.reshape(3, r1 - r0, C1 - C0)
             g["albedo"][sub] = alb_all.reshape(r1 - r0, C1 - C0, 3)
 
-    def _build_color_geometry(self):
+    def build_color_geometry(self):
         cfg = self.config
         light = cfg.lighting
         s = cfg.supersample
@@ -405,7 +405,7 @@ class VirtualRig:
             blocked[s] |= self._board_blocks(P[s], target)
         return blocked
 
-    def _build_depth_geometry(self):
+    def build_depth_geometry(self):
         cfg = self.config
         cam = cfg.depth
         w, h = cam.size
@@ -474,7 +474,7 @@ class VirtualRig:
         ``projector_image`` (default: what the projector shows now)."""
         cfg = self.config
         light, noise = cfg.lighting, cfg.camera_noise
-        geom = self._color_geom or self._build_color_geometry()
+        geom = self._color_geom or self.build_color_geometry()
         img = self._visible_projector_image() if projector_image is None else projector_image
         lin = self._linear_projector_image(img)
         w, h = cfg.color.size
@@ -536,7 +536,7 @@ class VirtualRig:
         """One depth frame (h, w) uint16 in device units (0 = invalid)."""
         cfg = self.config
         nz = cfg.depth_noise
-        geom = self._depth_geom or self._build_depth_geometry()
+        geom = self._depth_geom or self.build_depth_geometry()
         z = geom["z"].copy()
         valid = geom["valid"].copy()
         if nz.enabled:
@@ -668,12 +668,7 @@ class VirtualProjector:
         self.size = rig.config.projector.size
 
     def show(self, image: np.ndarray) -> None:
-        img = np.asarray(image)
-        w, h = self.size
-        if img.dtype != np.uint8 or img.shape[:2] != (h, w) or img.ndim not in (2, 3) or (
-                img.ndim == 3 and img.shape[2] != 3):
-            raise ValueError(f"projector image must be uint8 of shape ({h}, {w}) or ({h}, {w}, 3), "
-                             f"got {img.dtype} {img.shape}")
+        img = check_projector_frame(image, self.size)
         rig = self._rig
         # visible from frame `now + latency` on (real projectors lag behind the request)
         rig._shown.append((rig._frame + rig.config.projector_latency_frames, np.ascontiguousarray(img)))
@@ -692,13 +687,13 @@ class GroundTruth:
     def depth_mm(self) -> np.ndarray:
         """Exact depth (Z in the depth frame, mm) for every depth pixel that sees the
         scene, 0 where it sees nothing; no noise, no dropouts."""
-        g = self._rig._depth_geom or self._rig._build_depth_geometry()
+        g = self._rig._depth_geom or self._rig.build_depth_geometry()
         return np.where(g["hit"], g["z"], 0.0).astype(np.float32)
 
     def depth_valid(self) -> np.ndarray:
         """Where the simulated sensor can measure depth (seen by both imagers and the
         emitter, not grazing, within range), before random dropouts."""
-        g = self._rig._depth_geom or self._rig._build_depth_geometry()
+        g = self._rig._depth_geom or self._rig.build_depth_geometry()
         return g["valid"].copy()
 
     def projector_points(self, u, v) -> np.ndarray:
@@ -750,3 +745,29 @@ class GroundTruth:
         if r.board is not None:
             out["board"] = {"spec": str(r.board.spec), "T_world_board": r.board.T_world_board.tolist()}
         return out
+
+
+def rig_config(scale: float = 1.0, seed: int = 0, *, noise_free: bool = False, config: RigConfig | None = None,
+               **overrides) -> RigConfig:
+    """The virtual rig's configuration: ``RigConfig(seed=seed, **overrides)`` (or ``config``
+    with ``overrides`` replaced; its own seed then), every device's resolution times
+    ``scale`` (exactly the full-resolution rig at 1), noise-free if asked."""
+    if config is None:
+        cfg = RigConfig(seed=seed, **overrides)
+    else:
+        cfg = replace(config, **overrides) if overrides else config
+    if scale != 1.0:
+        cfg = cfg.scaled(scale)
+    if noise_free:
+        cfg = cfg.noise_free()
+    return cfg
+
+
+def make_rig(surface: Surface | str = "wavy", scale: float = 1.0, seed: int = 0, *, spacing_mm: float | None = None,
+             noise_free: bool = False, config: RigConfig | None = None, **overrides) -> VirtualRig:
+    """A virtual rig from a surface, a scale and a seed: the one way the commands, the
+    GUI, the benchmarks, the tools and the tests build one. ``surface`` is a
+    :class:`Surface`, a built-in name or a ``.npy`` height map (``spacing_mm``); the
+    configuration is :func:`rig_config`'s (``overrides`` are :class:`RigConfig` fields)."""
+    surf = surface if isinstance(surface, Surface) else load_surface(surface, spacing_mm)
+    return VirtualRig(surf, rig_config(scale, seed, noise_free=noise_free, config=config, **overrides))

@@ -12,19 +12,19 @@ import pytest
 
 from app.cli.main import main
 from app.accuracy.evaluate import blob_centroids, draw_targets, evaluate, fig7_plot
-from app.sim import RigConfig, VirtualRig
+from app.sim import make_rig, rig_config
 from calibration.calfile import save_calibration
 
 SCALE = 0.5
 
 
 def truth_cal(surface="plane", scale=SCALE):
-    return VirtualRig(surface, RigConfig(seed=0).scaled(scale)).truth.calibration()
+    return make_rig(surface, scale).truth.calibration()
 
 
 @pytest.mark.parametrize("surface", ["plane", "wavy", "corner", "floor"])
 def test_geometric_accuracy_with_the_exact_calibration(surface):
-    cfg = RigConfig(seed=0).scaled(SCALE)
+    cfg = rig_config(SCALE)
     res = evaluate(truth_cal(surface), surface, method="geometric", points=40, seed=0, config=cfg)
     s = res.summary
     assert s["n"] == 40
@@ -42,7 +42,7 @@ def test_perspective_view_is_accurate_for_its_eye():
     # eye sees each landing point on the plane
     from app.warp import Perspective
 
-    cfg = RigConfig(seed=0).scaled(SCALE)
+    cfg = rig_config(SCALE)
     s = evaluate(truth_cal("wavy"), "wavy", points=20, seed=2, config=cfg,
                  view=Perspective((150.0, 100.0, 600.0))).summary
     assert s["n"] == 20 and s["rmse_mm"] <= 1.0 and s["max_mm"] <= 2.5
@@ -52,7 +52,7 @@ def test_perspective_view_is_accurate_for_its_eye():
 def test_a_wrong_calibration_shows_up_in_the_error():
     # the calibration under test, not the truth, drives the warp: a projector focal
     # length 1 % too long must cost millimetres
-    cfg = RigConfig(seed=0).scaled(0.25)
+    cfg = rig_config(0.25)
     cal = truth_cal("plane", 0.25)
     K = cal.projector.K.copy()
     K[0, 0] *= 1.01

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from app.accuracy.evaluate import evaluate
-from app.sim import RigConfig, VirtualRig
+from app.sim import VirtualRig, make_rig
 from app.surface.area import detect_projection_area
 from app.accuracy.verify_camera import detect_dots, lift_to_plane, match_targets, verify_with_camera
 from calibration.calfile import Calibration, calibration_from_json
@@ -66,10 +66,9 @@ def test_match_targets_is_one_to_one_and_bounded():
 
 @pytest.fixture(scope="module")
 def plane_rig():
-    cfg = RigConfig(seed=0).scaled(SCALE)
-    rig = VirtualRig("plane", cfg)
+    rig = make_rig("plane", SCALE)
     cal = rig.truth.calibration()
-    return cfg, rig, cal
+    return rig.config, rig, cal
 
 
 def bumped(cal):

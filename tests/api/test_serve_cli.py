@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from app.api.client import ApiError, OmnisurfaceClient
-from app.sim import RigConfig, VirtualRig
+from app.sim import make_rig
 from app.surface.area import detect_projection_area
 from calibration.calfile import save_calibration
 
@@ -21,7 +21,7 @@ SCALE = 0.25
 
 @pytest.fixture(scope="module")
 def calib_file(tmp_path_factory):
-    rig = VirtualRig("plane", RigConfig(seed=0).scaled(SCALE))
+    rig = make_rig("plane", SCALE)
     cal = rig.truth.calibration()
     cal.projection_area = detect_projection_area(rig.camera, rig.projector, cal).to_json()
     return save_calibration(cal, tmp_path_factory.mktemp("serve") / "cal.json")

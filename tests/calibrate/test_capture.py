@@ -1,20 +1,16 @@
 """Capture sequencing through the seams, on the virtual rig."""
 
 import threading
-from dataclasses import replace
-
 import numpy as np
 import pytest
 
 from app.calibrate.capture import Cancelled, capture_sequence, run
-from app.sim import RigConfig, VirtualRig
+from app.sim import Lighting, make_rig
 
 
 def _rig(latency, auto_exposure=False):
-    cfg = RigConfig().scaled(0.25).noise_free()
-    cfg = replace(cfg, projector_latency_frames=latency,
-                  lighting=replace(cfg.lighting, auto_exposure=auto_exposure))
-    return VirtualRig("plane", cfg)
+    return make_rig("plane", 0.25, noise_free=True, projector_latency_frames=latency,
+                    lighting=Lighting(auto_exposure=auto_exposure))
 
 
 def _levels(rig, n=4):

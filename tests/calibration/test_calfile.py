@@ -5,14 +5,14 @@ import json
 import numpy as np
 import pytest
 
-from app.sim import RigConfig, VirtualRig
+from app.sim import make_rig
 from calibration.calfile import (VERSION, Calibration, CalibrationFileError, load_calibration, save_calibration)
 from calibration.models import CameraModel
 
 
 @pytest.fixture
 def cal():
-    c = VirtualRig("plane", RigConfig().scaled(0.25)).truth.calibration()
+    c = make_rig("plane", 0.25).truth.calibration()
     c.reports = {"camera": {"rms_px": 0.1234567890123}}
     c.observations = {"procam_poses": [{"name": "p0", "camera_px": [[1.5, 2.25]]}]}
     return c

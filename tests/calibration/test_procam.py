@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.sim import RigConfig, VirtualRig, builtin
+from app.sim import make_rig
 from app.calibrate.simulated import compare_to_truth, simulate_calibration
 from calibration.calfile import load_calibration, save_calibration
 from calibration.errors import CalibrationError
@@ -62,7 +62,7 @@ def test_too_few_poses_are_refused(sim_cal):
 
 def _depth_correspondences(surface_name, n=3000, noise_px=0.1, seed=0):
     """Points on a surface seen by the rig's projector (its truth), in the colour frame."""
-    rig = VirtualRig(builtin(surface_name), RigConfig().scaled(0.5))
+    rig = make_rig(surface_name, 0.5)
     rng = np.random.default_rng(seed)
     w, h = rig.projector.size
     u, v = rng.uniform(0, w - 1, n), rng.uniform(0, h - 1, n)

@@ -5,7 +5,7 @@ test modules import the fixtures they use)."""
 import numpy as np
 import pytest
 
-from app.sim import RigConfig, VirtualRig
+from app.sim import make_rig as make_virtual_rig
 from app.sim.geometry import make_T, rot_xyz_deg
 
 SCALE = 0.25
@@ -15,10 +15,8 @@ T_COLOR_DEPTH = make_T(rot_xyz_deg(2.0, -3.0, 1.5), [14.7, 0.4, 1.3])
 
 
 def make_rig(depth_unit_mm=1.0, seed=5, T_color_depth=T_COLOR_DEPTH, noise=True):
-    cfg = RigConfig(seed=seed, depth_unit_mm=depth_unit_mm, T_color_depth=T_color_depth.copy()).scaled(SCALE)
-    if not noise:
-        cfg = cfg.noise_free()
-    return VirtualRig("wavy", cfg)
+    return make_virtual_rig("wavy", SCALE, seed, noise_free=not noise, depth_unit_mm=depth_unit_mm,
+                            T_color_depth=T_color_depth.copy())
 
 
 def expected_frames(n=N_FRAMES, **kw):

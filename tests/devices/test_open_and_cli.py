@@ -73,9 +73,9 @@ def test_bag_specs_play_recordings(rig_recording, tmp_path):
 
 
 def test_calibration_for_another_serial_is_warned_about():
-    from app.sim import RigConfig, VirtualRig
+    from app.sim import make_rig
 
-    cal = VirtualRig("plane", RigConfig().scaled(0.25)).truth.calibration()   # made with serial "virtual"
+    cal = make_rig("plane", 0.25).truth.calibration()   # made with serial "virtual"
     assert calibration_device_warning(cal, DeviceIdentity("virtual", "Omnisurface virtual D435", "virtual")) is None
     w = calibration_device_warning(cal, DeviceIdentity("realsense", "Intel RealSense D435", "845112070123"))
     assert "virtual" in w and "845112070123" in w and "recalibrate" in w

@@ -1,12 +1,10 @@
 """The virtual rig's model of the projector's light in the depth (DepthNoise.projector_*),
 against the documented formula evaluated independently with OpenCV's projection."""
 
-from dataclasses import replace
-
 import cv2
 import numpy as np
 
-from app.sim import RigConfig, VirtualRig
+from app.sim import DepthNoise, make_rig
 from app.sim.geometry import apply_T, invert_T
 
 SCALE = 0.25
@@ -50,7 +48,7 @@ def _frames(rig, image, n):
 
 
 def test_bright_light_adds_the_modelled_dropouts_and_noise():
-    rig = VirtualRig("plane", RigConfig(seed=11).scaled(SCALE))
+    rig = make_rig("plane", SCALE, 11)
     nz = rig.config.depth_noise
     excess, _ = _expected_excess(rig)
     lit = np.isfinite(excess) & (excess > 0.2)
@@ -76,9 +74,8 @@ def test_bright_light_adds_the_modelled_dropouts_and_noise():
 
 
 def test_dark_content_leaves_the_depth_exactly_as_without_the_effect():
-    cfg = RigConfig(seed=4).scaled(SCALE)
-    off = replace(cfg, depth_noise=replace(cfg.depth_noise, projector_light=False))
-    a, b = VirtualRig("wavy", cfg), VirtualRig("wavy", off)
+    a = make_rig("wavy", SCALE, 4)
+    b = make_rig("wavy", SCALE, 4, depth_noise=DepthNoise(projector_light=False))
     w, h = a.projector.size
     img = np.full((h, w), 40, np.uint8)      # dim content: below the threshold
     for x in (a, b):
@@ -88,7 +85,7 @@ def test_dark_content_leaves_the_depth_exactly_as_without_the_effect():
 
 
 def test_dropouts_follow_the_bright_half_of_the_image():
-    rig = VirtualRig("plane", RigConfig(seed=2).scaled(SCALE))
+    rig = make_rig("plane", SCALE, 2)
     w, h = rig.projector.size
     img = np.zeros((h, w), np.uint8)
     img[:, : w // 2] = 255                     # left half of the projector image white

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from app.sim import DepthNoise, Lighting, RigConfig, VirtualRig, from_callable
+from app.sim import DepthNoise, Lighting, VirtualRig, from_callable, make_rig, rig_config
 from app.sim.geometry import make_T
 
 DOWN = np.array([[1.0, 0, 0], [0, -1, 0], [0, 0, -1]])  # camera axes looking straight down, x along world x
@@ -19,8 +19,8 @@ def _rvec_t(T_cam_world):
 
 
 def test_noise_free_plane_depth_matches_analytic_ray_plane():
-    cfg = replace(RigConfig().scaled(0.5).noise_free(), depth_unit_mm=0.02)
-    rig = VirtualRig("plane", cfg)
+    rig = make_rig("plane", 0.5, noise_free=True, depth_unit_mm=0.02)
+    cfg = rig.config
     depth = rig.render_depth().astype(np.float64) * cfg.depth_unit_mm
     K = cfg.depth.K
     assert np.all(cfg.depth.dist == 0)
@@ -38,8 +38,8 @@ def test_noise_free_plane_depth_matches_analytic_ray_plane():
 
 def _dot_centroids(scale, surface="plane", points=((0.5, 0.5), (0.2, 0.3), (0.8, 0.25), (0.3, 0.8), (0.75, 0.7))):
     light = replace(Lighting(), ambient=0.0, exposure=8.0)
-    cfg = replace(RigConfig().scaled(scale).noise_free(), lighting=light)
-    rig = VirtualRig(surface, cfg)
+    rig = make_rig(surface, scale, noise_free=True, lighting=light)
+    cfg = rig.config
     pw, ph = cfg.projector.size
     found, predicted = [], []
     gamma = cfg.lighting.camera_gamma
@@ -76,8 +76,7 @@ def test_single_pixel_dot_lands_at_the_analytic_pixel():
 
 
 def _straight_down_config(distance_mm, scale=1.0, **kw):
-    cfg = RigConfig(T_world_color=make_T(DOWN, [0.0, 0.0, distance_mm]), T_color_depth=np.eye(4), **kw)
-    return cfg.scaled(scale) if scale != 1.0 else cfg
+    return rig_config(scale, T_world_color=make_T(DOWN, [0.0, 0.0, distance_mm]), T_color_depth=np.eye(4), **kw)
 
 
 @pytest.mark.parametrize("distance_mm", [500.0, 1000.0])

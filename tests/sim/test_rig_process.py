@@ -4,7 +4,7 @@ for the same surface, seed and projector images."""
 import numpy as np
 import pytest
 
-from app.sim import RigConfig, VirtualRig
+from app.sim import make_rig
 from ui.controller import grid_test_pattern
 from app.sim.process import RigProcessSource
 
@@ -12,7 +12,7 @@ from app.sim.process import RigProcessSource
 def test_process_frames_equal_in_process_frames():
     src = RigProcessSource("wavy", scale=0.25, seed=3)
     try:
-        ref = VirtualRig("wavy", RigConfig(seed=3).scaled(0.25))
+        ref = make_rig("wavy", 0.25, 3)
         assert src.twin.projector.size == ref.projector.size == (480, 270)
         assert np.allclose(src.color_model.K, ref.camera.color_model.K)
         grid = grid_test_pattern(ref.projector.size)

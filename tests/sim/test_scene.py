@@ -1,13 +1,11 @@
 """Surfaces, ray casting, boards, determinism and the device seams of the virtual rig."""
 
-from dataclasses import replace
-
 import cv2
 import numpy as np
 import pytest
 
 from app.devices import FrameSource, ProjectorOutput
-from app.sim import RigConfig, VirtualRig, builtin, from_callable, from_heightmap, load_surface
+from app.sim import Lighting, VirtualRig, builtin, from_callable, from_heightmap, load_surface, make_rig
 from app.sim.geometry import make_T, rot_xyz_deg
 from app.sim.raycast import cast_surface
 
@@ -52,8 +50,8 @@ def test_raycast_finds_the_first_hit_within_0_01_mm(name):
 
 
 def test_heightmap_and_callable_give_the_frames_of_the_builtin(tmp_path):
-    cfg = RigConfig(seed=3).scaled(SMALL)
-    ref = VirtualRig("wavy", cfg)
+    ref = make_rig("wavy", SMALL, 3)
+    cfg = ref.config
     spacing = 1.0
     xs = np.arange(-800, 800 + spacing, spacing)  # wider than the depth camera's view
     ys = np.arange(-550, 550 + spacing, spacing)
@@ -102,7 +100,7 @@ def test_bad_surfaces_are_refused_with_a_reason(tmp_path):
 
 def test_same_seed_same_frames_different_seed_different_noise():
     def frames(seed):
-        rig = VirtualRig("floor", RigConfig(seed=seed).scaled(SMALL))
+        rig = make_rig("floor", SMALL, seed)
         return [rig.camera.read() for _ in range(2)]
 
     a, b, c = frames(5), frames(5), frames(6)
@@ -118,8 +116,7 @@ def test_same_seed_same_frames_different_seed_different_noise():
 
 @pytest.mark.parametrize("spec", ["chess:9x6:25", "charuco:5x7:30:22:DICT_6X6_250"])
 def test_rendered_board_is_found_where_the_truth_says(spec):
-    cfg = RigConfig().scaled(0.5)
-    rig = VirtualRig("plane", cfg)
+    rig = make_rig("plane", 0.5)
     rig.place_board(spec, make_T(rot_xyz_deg(180 + 20, 12, 4), [-110.0, 70.0, 160.0]))
     gray = cv2.cvtColor(rig.camera.read().color, cv2.COLOR_BGR2GRAY)
     truth = rig.truth.board_corners_px()
@@ -139,7 +136,7 @@ def test_rendered_board_is_found_where_the_truth_says(spec):
 
 
 def test_board_occludes_the_surface_in_depth():
-    rig = VirtualRig("plane", RigConfig().scaled(SMALL).noise_free())
+    rig = make_rig("plane", SMALL, noise_free=True)
     before = rig.truth.depth_mm()
     rig.place_board("chess:9x6:25", make_T(rot_xyz_deg(180, 0, 0), [-100.0, -60.0, 100.0]))
     after = rig.truth.depth_mm()
@@ -148,7 +145,7 @@ def test_board_occludes_the_surface_in_depth():
 
 
 def test_virtual_devices_implement_the_seams():
-    rig = VirtualRig("plane", RigConfig().scaled(SMALL))
+    rig = make_rig("plane", SMALL)
     assert isinstance(rig.camera, FrameSource)
     assert isinstance(rig.projector, ProjectorOutput)
     f = rig.camera.read()
@@ -168,8 +165,7 @@ def test_virtual_devices_implement_the_seams():
 
 @pytest.mark.parametrize("latency", [0, 2])
 def test_projected_image_appears_after_the_projector_latency(latency):
-    cfg = replace(RigConfig().scaled(SMALL).noise_free(), projector_latency_frames=latency)
-    rig = VirtualRig("plane", cfg)
+    rig = make_rig("plane", SMALL, noise_free=True, projector_latency_frames=latency)
     pw, ph = rig.projector.size
     dark = rig.camera.read().color.mean()
     rig.projector.show(np.full((ph, pw), 255, np.uint8))
@@ -179,8 +175,7 @@ def test_projected_image_appears_after_the_projector_latency(latency):
 
 
 def test_auto_exposure_adapts_and_can_be_locked():
-    cfg = replace(RigConfig().scaled(SMALL), lighting=replace(RigConfig().lighting, auto_exposure=True))
-    rig = VirtualRig("plane", cfg)
+    rig = make_rig("plane", SMALL, lighting=Lighting(auto_exposure=True))
     pw, ph = rig.projector.size
     rig.projector.show(np.full((ph, pw), 255, np.uint8))
     e0 = rig.camera.exposure
@@ -200,7 +195,7 @@ def test_auto_exposure_adapts_and_can_be_locked():
 def test_grey_and_colour_paths_render_the_same_grey_image(surface):
     # a grey image on a scene of one tint takes a one-plane shortcut; it must equal
     # the full three-plane rendering of the same image given as BGR
-    rig = VirtualRig(surface, RigConfig().scaled(SMALL).noise_free())
+    rig = make_rig(surface, SMALL, noise_free=True)
     pw, ph = rig.projector.size
     grey = (np.indices((ph, pw)).sum(axis=0) % 7 * 36).astype(np.uint8)
     a = rig.render_color(grey).astype(int)
@@ -213,7 +208,7 @@ def test_grey_and_colour_paths_render_the_same_grey_image(surface):
 def test_a_board_pose_recomputes_only_what_it_changes_and_gets_the_same_frame():
     spec = "chess:9x6:18"
     T = make_T(rot_xyz_deg(180 + 25, -15, 10), [-60.0, 20.0, 120.0])
-    rig = VirtualRig("boxes", RigConfig().scaled(SMALL).noise_free())
+    rig = make_rig("boxes", SMALL, noise_free=True)
     rig.camera.read()                               # board-free geometry cached
     rig.place_board(spec, T)
     partial = rig.render_color(np.full(rig.projector.size[::-1], 255, np.uint8))
@@ -236,7 +231,7 @@ def test_an_albedo_image_paints_the_surface():
     np.testing.assert_allclose(vals, [[1, 1, 1], [0, 0, 0], [0.5, 0.5, 0.5]], atol=1e-6)
     surf = builtin("plane")
     surf.albedo = a
-    rig = VirtualRig(surf, RigConfig().scaled(SMALL).noise_free())
+    rig = make_rig(surf, SMALL, noise_free=True)
     pw, ph = rig.projector.size
     frame = rig.render_color(np.full((ph, pw), 255, np.uint8)).astype(float)
     # the camera sees the white half of the footprint bright and the black half dark

@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
-from app.sim import RigConfig, VirtualRig
+from app.sim import make_rig
 from app.surface.area import (AreaDetectionError, ProjectionArea, detect_projection_area, fit_plane,
                               footprint_corners, footprint_mask, largest_rectangle)
 from app.warp.geometry import invert_T, transform
@@ -130,7 +130,7 @@ def test_footprint_needs_light():
 
 @pytest.fixture(scope="module")
 def floor_rig():
-    rig = VirtualRig("floor", RigConfig(seed=3).scaled(0.5))
+    rig = make_rig("floor", 0.5, 3)
     cal = rig.truth.calibration()
     area = detect_projection_area(rig.camera, rig.projector, cal)
     return rig, cal, area

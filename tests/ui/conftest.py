@@ -67,10 +67,10 @@ def plane_calibration_json():
     """The quarter-resolution plane rig's true calibration plus the projection area
     detected on an identical rig (seed 0), as JSON (make a fresh Calibration per test
     with ``calibration_from_json``)."""
-    from app.sim import RigConfig, VirtualRig
+    from app.sim import make_rig
     from app.surface.area import detect_projection_area
 
-    ref = VirtualRig("plane", RigConfig(seed=0).scaled(SCALE))
+    ref = make_rig("plane", SCALE)
     cal = ref.truth.calibration()
     cal.device = ref.camera.identity.to_json()
     detect_projection_area(ref.camera, ref.projector, cal)
@@ -104,7 +104,7 @@ def make_live_window(qtbot, make_window, plane_calibration_json):
     connected, holding the plane rig's calibration and projection area, on the Live
     step (Live not started); closed after the test."""
     from calibration.calfile import calibration_from_json
-    from ui.main_window import mark_steps_from_calibration
+    from app.session import mark_steps_from_calibration
 
     made = []
 

@@ -144,9 +144,9 @@ def test_step_gates_and_override_warning(qtbot, win):
 
 
 def test_calibration_save_load_and_unsaved_close(qtbot, win, tmp_path):
-    from app.sim import RigConfig, VirtualRig
+    from app.sim import make_rig
 
-    truth = VirtualRig("plane", RigConfig().scaled(SCALE)).truth.calibration()
+    truth = make_rig("plane", SCALE).truth.calibration()
     path = tmp_path / "cal" / "rig.json"
     win.ask_save_path = lambda: str(path)
     assert not win.save_action.isEnabled()
@@ -254,7 +254,7 @@ def test_gui_thread_stalls_while_the_live_preview_runs(qtbot, win):
 
 
 def test_live_runs_the_pipeline_with_a_loaded_calibration(qtbot, win, tmp_path):
-    from app.sim import RigConfig, VirtualRig
+    from app.sim import make_rig
     from app.surface.area import detect_projection_area
     from app.warp.geometry import invert_T, transform
     from calibration.calfile import save_calibration
@@ -263,7 +263,7 @@ def test_live_runs_the_pipeline_with_a_loaded_calibration(qtbot, win, tmp_path):
     connect(qtbot, win)
     assert "calibration" in win.live_page.why_not()
     # the rig's true calibration plus the projection area detected on an identical rig
-    ref = VirtualRig("plane", RigConfig(seed=0).scaled(SCALE))
+    ref = make_rig("plane", SCALE)
     cal = ref.truth.calibration()
     area = detect_projection_area(ref.camera, ref.projector, cal)
     cal.projection_area = area.to_json()

@@ -170,9 +170,9 @@ def test_screen_removed_closes_and_returned_screen_offers_put_back(qtbot, window
 
 
 def test_mirror_gets_the_frames_and_the_tee_feeds_the_rig_on_the_pump_thread(qtbot, window):
-    from app.sim import RigConfig, VirtualRig
+    from app.sim import make_rig
 
-    rig = VirtualRig("plane", RigConfig(seed=1).scaled(0.25).noise_free())
+    rig = make_rig("plane", 0.25, 1, noise_free=True)
     window.open_on(QApplication.primaryScreen())
     tee = ProjectorTee(window, rig)
     assert tee.size == rig.projector.size == (480, 270)

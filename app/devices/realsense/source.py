@@ -365,6 +365,11 @@ class RealSenseSource:
             if time.monotonic() >= deadline or (self._playback is not None and self._ended()):
                 return None
 
+    def raw_frameset(self, timeout_s: float = 2.0):
+        """The next librealsense frame set as it comes (unconverted, unaligned), or None
+        within ``timeout_s``: for benchmarks that run librealsense's own processing on it."""
+        return self._wait(timeout_s)
+
     def _restart(self) -> None:
         """Play the recording again from its start (``loop``)."""
         try:
