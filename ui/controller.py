@@ -10,6 +10,7 @@ import numpy as np
 from PySide6.QtCore import QObject, Signal
 from PySide6.QtGui import QGuiApplication
 
+from app.devices.base import check_projector_frame
 from app.session import DeviceChoice, Session, StepStatus
 from app.viz import grid_pattern
 from app.rigs.choice import OpenDevice, open_device
@@ -48,6 +49,11 @@ class ProjectorTee:
     The rig's projector is fed through ``sink`` (the rig process takes the frame
     with its next read) or, for a rig in this process, on the frame pump's thread
     (the rig is not shared between threads) via :meth:`apply_pending`.
+
+    Its own job, beside :class:`app.live.output.LiveOutput` (which Live shows to, and
+    which feeds the same ``sink``): the one output of the session's devices outside
+    Live (test pattern, blank, the calibration steps), fanned out to both projectors,
+    with the projector's size.
     """
 
     def __init__(self, window: ProjectorWindow | None, rig=None, sink=None) -> None:
@@ -66,10 +72,7 @@ class ProjectorTee:
         return (0, 0)
 
     def show(self, image: np.ndarray) -> None:
-        img = np.asarray(image)
-        w, h = self.size
-        if img.dtype != np.uint8 or img.shape[:2] != (h, w):
-            raise ValueError(f"projector frame must be uint8 ({h}, {w}[, 3]), got {img.dtype} {img.shape}")
+        img = check_projector_frame(image, self.size)
         if self.window is not None and self.window.is_open():
             self.window.show(fit_1to1(img, self.window.size))
         if self.sink is not None:

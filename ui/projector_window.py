@@ -27,6 +27,8 @@ from PySide6.QtCore import QObject, QPoint, Qt, Signal
 from PySide6.QtGui import QGuiApplication, QImage, QKeyEvent, QPainter, QScreen
 from PySide6.QtWidgets import QWidget
 
+from app.devices.base import check_projector_frame
+
 
 def native_size(screen: QScreen) -> tuple[int, int]:
     """(width, height) of a screen in device pixels."""
@@ -152,12 +154,7 @@ class ProjectorWindow(QObject):
         return native_size(scr) if scr is not None else (0, 0)
 
     def show(self, image: np.ndarray) -> None:
-        img = np.asarray(image)
-        w, h = self.size
-        if img.dtype != np.uint8 or img.ndim not in (2, 3) or img.shape[:2] != (h, w) or (
-                img.ndim == 3 and img.shape[2] != 3):
-            raise ValueError(f"projector frame must be uint8 of shape ({h}, {w}) or ({h}, {w}, 3), "
-                             f"got {img.dtype} {img.shape}")
+        img = check_projector_frame(image, self.size)
         self._grey = img.ndim == 2
         self.widget.set_frame(img)   # its own copy: the caller may reuse ``image`` at once
         if self.mirror is not None:

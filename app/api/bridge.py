@@ -91,12 +91,9 @@ class ApiBridge:
     def route(self, content) -> None:
         """The operator's content changed (or Live started): draw the robot's symbols over it."""
         self.target.base = content
-        svc = self.service
-        if svc._loop is not None and svc._loop.is_running():
-            import asyncio
-            asyncio.run_coroutine_threadsafe(svc._apply(True), svc._loop)   # not waited for: the GUI goes on
-        elif self.page.pipeline is not None:
-            self.page.pipeline.set_content(content)
+        if not self.service.refresh(wait=False):     # not waited for: the GUI goes on
+            if self.page.pipeline is not None:       # no service loop: the content as it is
+                self.page.pipeline.set_content(content)
 
     def _output_created(self, output) -> None:
         output.blank = self.target.blank

@@ -38,53 +38,45 @@ from app.api.robot_frame import (MAX_REGISTRATION_RMS_MM, check_rigid, fit_rigid
                                  robot_frame_record)
 from app.api.scene import RobotScene, decode_image
 from app.api.schema import API_VERSION, ID_PATTERN, LIMITS, PREFIX, RequestError, openapi, parse_json, validate
+from app.devices.base import ProjectorOutput
+from app.live.output import LiveOutput
+from app.live.seams import BlankableOutput, Pipeline
 
 MAX_CLIENTS_TRACKED = 1024
 MAX_WEBSOCKETS = 32
 
 
 class SceneContent:
-    """A rendered scene as pipeline content: ``render`` returns the image (no work on
-    the live loop) and tells ``on_shown`` the first time the pipeline uses it."""
+    """A rendered scene as pipeline content (a :class:`~app.live.seams.ShownReporting`):
+    ``render`` returns the image (no work on the live loop) and tells ``on_shown``
+    (``on_shown(version)``, a public callback: :meth:`ProjectionTarget.set_content`
+    sets it) the first time the pipeline uses it."""
 
     def __init__(self, image: np.ndarray, version: int, on_shown=None) -> None:
         self.image = image
         self.version = version
-        self._on_shown = on_shown
+        #: called with ``version`` once, when a pipeline first shows this (None: nobody)
+        self.on_shown = on_shown
         self._told = False
 
-    def render(self, grid) -> np.ndarray:
-        if not self._told and self._on_shown is not None:
+    def mark_shown(self) -> None:
+        """Tell ``on_shown`` (the first time only) that a pipeline shows this now."""
+        if not self._told and self.on_shown is not None:
             self._told = True
-            self._on_shown(self.version)
+            self.on_shown(self.version)
+
+    def render(self, grid) -> np.ndarray:
+        self.mark_shown()
         return self.image
 
 
-class GatedOutput:
-    """A projector output that can be blanked: while blank it shows black."""
+def gated_output(projector: ProjectorOutput) -> LiveOutput:
+    """A projector output that can be blanked (while blank it shows black) over
+    ``projector``: a :class:`~app.live.output.LiveOutput` that passes every frame to
+    ``projector.show`` and keeps none (nobody takes them: the headless service)."""
+    return LiveOutput(projector.size, sink=projector.show, keep=False)
 
-    def __init__(self, projector) -> None:
-        self.projector = projector
-        self.size = tuple(projector.size)
-        self.blank = False
-        self._black = None
-        self._lock = threading.Lock()
 
-    def _zeros(self):
-        w, h = self.size
-        if self._black is None:
-            self._black = np.zeros((h, w, 3), np.uint8)
-        return self._black
-
-    def set_blank(self, on: bool) -> None:
-        with self._lock:                  # a frame being shown finishes first; then black
-            self.blank = bool(on)
-            if self.blank:
-                self.projector.show(self._zeros())
-
-    def show(self, image: np.ndarray) -> None:
-        with self._lock:
-            self.projector.show(self._zeros() if self.blank else image)
 
 
 class SurfaceShiftWatch:
@@ -131,15 +123,18 @@ class SurfaceShiftWatch:
 
 
 class ProjectionTarget:
-    """What the service drives: a :class:`app.live.pipeline.LivePipeline` whose projector output
-    is a :class:`GatedOutput`. The GUI subclasses it for its own pipeline life cycle.
+    """What the service drives: a :class:`app.live.seams.Pipeline` whose projector output
+    is a :class:`~app.live.seams.BlankableOutput` (``gate``: :func:`gated_output`, or the
+    Live page's :class:`~app.live.output.LiveOutput`). The GUI subclasses it for its own
+    pipeline life cycle.
 
     Attributes:
         device: the camera's identity (JSON-ready) for the status.
         base: content drawn under the robot's symbols (None: black).
     """
 
-    def __init__(self, pipeline=None, gate: GatedOutput | None = None, device: dict | None = None,
+    def __init__(self, pipeline: Pipeline | None = None, gate: BlankableOutput | None = None,
+                 device: dict | None = None,
                  calib_path=None) -> None:
         self.pipeline = pipeline
         self.gate = gate
@@ -174,12 +169,13 @@ class ProjectionTarget:
         p = self.pipeline
         return p.frames if p is not None else None
 
-    def set_content(self, content) -> int | None:
-        """Hand a content to the pipeline; the number of frames shown so far."""
+    def set_content(self, content: SceneContent) -> int | None:
+        """Hand a content to the pipeline; the number of frames shown so far. Its
+        ``on_shown`` is set: the pipeline's first use of it marks it shown."""
         p = self.pipeline
         if p is None:
             return None
-        content._on_shown = lambda version: self._shown(p, version)
+        content.on_shown = lambda version: self._shown(p, version)
         p.set_content(content)
         return p.frames
 
@@ -217,9 +213,8 @@ class ProjectionTarget:
             frames = p.frames
             if frames != self._bump_frame:          # once per new frame
                 self._bump_frame = frames
-                w = getattr(p, "warper", None)
-                self._bump_fault = self.bump_watch.update(getattr(w, "coarse_plane", None),
-                                                          tuple(p.area.size_mm), time.monotonic())
+                self._bump_fault = self.bump_watch.update(_surface_samples(p), tuple(p.area.size_mm),
+                                                          time.monotonic())
             if self._bump_fault:
                 out.append(self._bump_fault)
         return out
@@ -228,8 +223,7 @@ class ProjectionTarget:
         """The surface point (plane frame, mm) under plane (x, y): the median height of
         the live warp's surface samples within 6 mm, else z = 0."""
         x, y = float(xy[0]), float(xy[1])
-        w = getattr(self.pipeline, "warper", None)
-        P = getattr(w, "coarse_plane", None)
+        P = _surface_samples(self.pipeline)
         if P is not None:
             P = P.reshape(-1, 3)
             d = np.hypot(P[:, 0] - x, P[:, 1] - y)
@@ -248,6 +242,13 @@ class ProjectionTarget:
             return None
         from calibration.calfile import save_calibration
         return str(save_calibration(cal, self.calib_path))
+
+
+def _surface_samples(pipeline) -> np.ndarray | None:
+    """The live warp's surface samples (plane frame) of ``pipeline``'s frame made last;
+    None without a pipeline, or for a stand-in without a warper (the service's tests)."""
+    warper = getattr(pipeline, "warper", None)
+    return warper.coarse_plane if warper is not None else None
 
 
 class _Bucket:
@@ -716,8 +717,7 @@ class ApiService:
             await self._runner.setup()
             site = web.TCPSite(self._runner, host, port)
             await site.start()
-            sock = site._server.sockets[0]
-            self.host, self.port = sock.getsockname()[:2]
+            self.host, self.port = self._runner.addresses[0][:2]
 
         try:
             loop.run_until_complete(up())
@@ -738,10 +738,25 @@ class ApiService:
         """Run ``coro_fn(*args)`` on the service's loop from another thread."""
         return asyncio.run_coroutine_threadsafe(coro_fn(*args), self._loop).result(timeout_s)
 
-    def refresh(self) -> None:
-        """Re-render and hand over the scene (e.g. the GUI's base content changed)."""
-        if self._loop is not None and self._loop.is_running():
+    @property
+    def running(self) -> bool:
+        """The service's loop runs (between :meth:`start` and :meth:`stop`)."""
+        loop = self._loop
+        return loop is not None and loop.is_running()
+
+    def refresh(self, wait: bool = True) -> bool:
+        """Re-render and hand over the scene (e.g. the GUI's base content changed):
+        waited for, or (``wait=False``) only scheduled on the service's loop, so that
+        the caller (the GUI thread) goes on at once. False (nothing done) when the
+        service is not running."""
+        loop = self._loop
+        if loop is None or not loop.is_running():
+            return False
+        if wait:
             self.call(self._apply, True)
+        else:
+            asyncio.run_coroutine_threadsafe(self._apply(True), loop)
+        return True
 
     def stop(self, timeout_s: float = 5.0) -> None:
         if self._thread is None:
@@ -776,15 +791,14 @@ def rig_target(surface: str = "wavy", scale: float = 1.0, seed: int = 0):
     benchmark and the docs' pictures."""
     from app.content import SymbolScene
     from app.live.pipeline import LivePipeline
-    from app.sim import RigConfig, VirtualRig
+    from app.sim import make_rig
     from app.surface.area import detect_projection_area
 
-    cfg = RigConfig(seed=seed)
-    rig = VirtualRig(surface, cfg.scaled(scale) if scale != 1.0 else cfg)
+    rig = make_rig(surface, scale, seed)
     cal = rig.truth.calibration()
     area = detect_projection_area(rig.camera, rig.projector, cal)
-    cal.projection_area = area.to_json()
-    gate = GatedOutput(rig.projector)
+    cal.set_projection_area(area)
+    gate = gated_output(rig.projector)
     pipeline = LivePipeline(rig.camera, gate, cal, SymbolScene())
     return rig, area, ProjectionTarget(pipeline, gate, device=rig.camera.identity.to_json())
 

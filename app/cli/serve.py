@@ -84,7 +84,7 @@ def auth_settings(host: str, allow_remote: bool, auth: bool, token_file) -> tupl
 
 
 def run(args) -> int:
-    from app.api.service import ApiService, GatedOutput, ProjectionTarget
+    from app.api.service import ApiService, ProjectionTarget, gated_output
     from app.content import SymbolScene
     from app.rigs.open import open_rig
     from app.live.pipeline import LivePipeline
@@ -117,7 +117,7 @@ def run(args) -> int:
         rig.source.close()
         return fail(f"the calibration's projector is {cal.projector.size[0]}x{cal.projector.size[1]} px, the "
                     f"rig's {rig.projector.size[0]}x{rig.projector.size[1]} (a --sim-scale mismatch?)")
-    gate = GatedOutput(rig.projector)
+    gate = gated_output(rig.projector)
     try:
         pipeline = LivePipeline(rig.source, gate, cal, SymbolScene())   # black until a robot says more
     except (ValueError, RuntimeError) as exc:

@@ -1,12 +1,16 @@
 """Where the live pipeline's frames go: :class:`LiveOutput`, a
-:class:`~app.devices.base.ProjectorOutput` that keeps the newest frame for the
-projector window and the views."""
+:class:`~app.live.seams.BlankableOutput` (a :class:`~app.devices.base.ProjectorOutput`
+that can go black) that keeps the newest frame for the projector window and the
+views, and hands every frame to a sink (the virtual rig's projector, or the headless
+service's projector: :func:`app.api.service.gated_output`)."""
 
 from __future__ import annotations
 
 import threading
 
 import numpy as np
+
+from app.devices.base import check_projector_frame
 
 
 class LiveOutput:
@@ -18,12 +22,17 @@ class LiveOutput:
     (peek), however many frames come meanwhile (no torn frame on the projector).
 
     ``tag`` (optional, called on the caller's thread with each frame) returns what
-    belongs with the frame (the warp map that made it); :meth:`peek` gives both."""
+    belongs with the frame (the warp map that made it); :meth:`peek` gives both.
 
-    def __init__(self, size: tuple[int, int], sink=None, tag=None) -> None:
+    ``sink`` (optional, ``sink(image)`` on the caller's thread) gets every frame as it
+    goes out (black while blank). ``keep=False``: nothing is kept (no copy; ``take``
+    and ``peek`` give nothing), the output only gates frames on to ``sink``."""
+
+    def __init__(self, size: tuple[int, int], sink=None, tag=None, keep: bool = True) -> None:
         self.size = tuple(size)
         self.sink = sink
         self.tag = tag
+        self.keep = bool(keep)
         self._lock = threading.Lock()
         self._latest: np.ndarray | None = None
         self._latest_tag = None
@@ -51,22 +60,21 @@ class LiveOutput:
         return b
 
     def show(self, image: np.ndarray) -> None:
-        img = np.asarray(image)
-        w, h = self.size
-        if img.dtype != np.uint8 or img.shape[:2] != (h, w):
-            raise ValueError(f"projector frame must be uint8 ({h}, {w}[, 3]), got {img.dtype} {img.shape}")
+        img = check_projector_frame(image, self.size)
         with self._show_lock:         # set_blank's black frame is never followed by an older one
             if self.blank:
                 if self._black is None or self._black.shape != img.shape:
                     self._black = np.zeros_like(img)
                 img = self._black     # never written again: no copy needed
-            else:
+            elif self.keep:
                 with self._lock:
                     buf = self._buffer(img)
                 np.copyto(buf, img)
                 img = buf
             if self.sink is not None:
                 self.sink(img)
+            if not self.keep:
+                return
             tag = self.tag() if self.tag is not None else None
             with self._lock:
                 self._latest = img

@@ -52,20 +52,22 @@ from collections import deque
 import numpy as np
 
 from app.devices.base import DeviceDisconnected
+from app.live.seams import Refiner, RefinerSpec
 from app.warp import ContentGrid, Orthographic, make_warper, pick_step
 
 STAGES = ("refine_ms", "intersect_ms", "upsample_ms", "render_ms", "remap_ms", "show_ms", "total_ms")
 
 
 class LivePipeline:
-    """See the module docstring.
+    """See the module docstring. A :class:`app.live.seams.Pipeline` (as is
+    :class:`app.live.process.ProcessPipeline`, the same run in a child process).
 
     Args:
         source: frame source; projector: projector output.
         cal: the calibration (with the projection area) ; area: the
             :class:`~app.surface.area.ProjectionArea` (default: from ``cal``).
         content: anything with ``render(grid) -> (h, w, 3) uint8`` (:mod:`app.content`).
-        refiner: a DepthRefiner (default: a new ``DepthRefiner("default")``).
+        refiner: a :class:`~app.live.seams.Refiner` (default: a new ``DepthRefiner("default")``).
         method: ``geometric`` or ``paper``; view: viewing model (geometric only).
         on_disconnect: ``"freeze"`` (keep the last image) or ``"blank"`` (show black).
     """
@@ -79,8 +81,10 @@ class LivePipeline:
         if on_disconnect not in ("freeze", "blank"):
             raise ValueError(f"on_disconnect must be 'freeze' or 'blank', got {on_disconnect!r}")
         if refiner is None:
-            from app.surface.refine import DepthRefiner
-            refiner = DepthRefiner(mode="default")
+            refiner = RefinerSpec.default().build()
+        elif not isinstance(refiner, Refiner):
+            raise TypeError(f"refiner must have refine(), reset(), mode and params (app.live.seams.Refiner), "
+                            f"got {type(refiner).__name__}")
         self.source = source
         self.projector = projector
         self.cal = cal
@@ -91,7 +95,7 @@ class LivePipeline:
                                   step=step or pick_step(cal.projector.size, 24))
         # refine only the part of the depth frame the projector's rays can cross
         w, h = cal.depth.size
-        align = int(getattr(refiner, "params", {}).get("decimate", 1))     # on the refiner's block grid
+        align = int(refiner.params.get("decimate", 1))     # on the refiner's block grid
         self.depth_roi = self.warper.depth_roi(align=align) if crop_depth else (0, 0, w, h)
         self.on_disconnect = on_disconnect
         self.freeze_surface = bool(freeze_surface)
@@ -163,7 +167,7 @@ class LivePipeline:
     @property
     def view(self):
         """The warper's viewing model (:class:`~app.warp.Orthographic` for the paper's method)."""
-        return getattr(self.warper, "view", Orthographic())
+        return self.warper.view if self.warper.method == "geometric" else Orthographic()
 
     def set_view(self, view) -> None:
         """Use viewing model ``view`` (None = orthographic, or a :class:`~app.warp.Perspective`)

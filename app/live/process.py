@@ -1,11 +1,11 @@
 """The live pipeline's work in a child process: the camera stays here, the
 refinement, the warp and the rendering run there.
 
-:class:`ProcessPipeline` has the interface the GUI and the robot API use of a
-:class:`app.live.pipeline.LivePipeline` (``start``/``stop``, ``set_content``,
-``set_view``, ``freeze_surface``, ``stats``, ``frames``, ``grid``, ``area``,
-``cal``, ``warper.us``/``vs``/``coarse_plane``, ``shown_coarse``,
-``surface_mm``, ``last_frameset``). Why: in a process with a GUI, the pipeline's
+:class:`ProcessPipeline` is, like :class:`app.live.pipeline.LivePipeline`, an
+:class:`app.live.seams.Pipeline` (the interface the GUI and the robot API use); its
+``warper`` is a :class:`~app.live.seams.WarpReport`, what the child reports of its
+own warper; the child refines with the refiner given here, built afresh there from
+its :class:`~app.live.seams.RefinerSpec`. Why: in a process with a GUI, the pipeline's
 threads share Python's GIL with the GUI thread, so every paint that calls into
 Python can wait behind them. In a child process they share nothing with it but
 the CPUs, and the child runs at the workers' lower priority (:mod:`app.system.threads`).
@@ -43,32 +43,22 @@ from collections import deque
 import numpy as np
 
 from app.devices.base import DeviceDisconnected
+from app.live.seams import Refiner, RefinerSpec, ShownReporting, WarpReport
 
 #: frame slots in the shared file (one being filled, one being shown, one spare)
 SLOTS = 3
 
 
-class _RemoteWarp:
-    """What the parent knows of the child's warper: its projector grid, method and
-    viewing model, and the coarse map and surface samples of the frame shown last."""
-
-    def __init__(self, method: str, view) -> None:
-        self.method = method
-        self.view = view
-        self.us = None
-        self.vs = None
-        self.coarse = None          # the coarse map of the frame shown last
-        self.coarse_plane = None
-
-
 class ProcessPipeline:
     """A :class:`app.live.pipeline.LivePipeline` run in a child process (see the module
-    docstring). Arguments as :class:`~app.live.pipeline.LivePipeline`'s; ``surface_max_w``: the
-    refined depth comes back shrunk (nearest) to at most this width (None: as it is)."""
+    docstring). Arguments as :class:`~app.live.pipeline.LivePipeline`'s (``refiner``: the
+    child builds the same, from its :class:`~app.live.seams.RefinerSpec`; this one is
+    not used here); ``surface_max_w``: the refined depth comes back shrunk (nearest) to
+    at most this width (None: as it is)."""
 
     def __init__(self, source, projector, cal, content, method: str = "geometric", view=None,
                  freeze_surface: bool = False, on_disconnect: str = "freeze", px_per_mm: float = 5.0,
-                 surface_max_w: int | None = None, window: int = 120) -> None:
+                 surface_max_w: int | None = None, window: int = 120, refiner=None) -> None:
         from app.surface.area import ProjectionArea
         from app.warp import ContentGrid, Orthographic
 
@@ -82,16 +72,20 @@ class ProcessPipeline:
         self.source = source
         self.projector = projector
         self.cal = cal
+        spec = RefinerSpec.default() if refiner is None else RefinerSpec.of(refiner)   # TypeError if not one
         self.area = ProjectionArea.from_calibration(cal)   # raises where the calibration has no area
         self.grid = ContentGrid.for_area(self.area.size_mm, px_per_mm)
-        self.warper = _RemoteWarp(method, view)
+        #: the refiner the child refines with (its spec travels; this object stays here, unused)
+        self.refiner: Refiner = spec.build() if refiner is None else refiner
+        #: the child's warper as it reports it: its grid once built, the maps of the frame shown last
+        self.warper = WarpReport(method, view)
         self.on_disconnect = on_disconnect
         self._freeze = bool(freeze_surface)
         self._content = content
         self._content_id = 0
         self._contents: dict[int, object] = {}
-        self._settings = dict(method=method, view=view, on_disconnect=on_disconnect, px_per_mm=px_per_mm,
-                              surface_max_w=surface_max_w, window=window)
+        self._settings = dict(method=method, on_disconnect=on_disconnect, px_per_mm=px_per_mm,
+                              surface_max_w=surface_max_w, window=window, refiner=spec)
         self.frames = 0
         self.connected = True
         self.last_error: str | None = None
@@ -350,8 +344,8 @@ class ProcessPipeline:
                 self._shown(arg, slots)
             elif kind == "content_used":
                 c = self._contents.get(arg)
-                if getattr(c, "_on_shown", None) is not None:
-                    c.render(self.grid)   # its render tells whoever waits that it is shown now
+                if isinstance(c, ShownReporting):
+                    c.mark_shown()        # tells whoever waits that it is shown now
             elif kind == "error":         # the child could not go on: "stopped" follows
                 self._gone(arg)
             elif kind == "note":
@@ -414,12 +408,12 @@ def _dumps(msg) -> bytes:
 
 def _portable(content):
     """``content`` as it can travel to the child: a content that wants to be told when
-    it is first shown (``_on_shown``, the robot API's) goes without that hook (its
-    first use is reported back, and the original here is told)."""
-    if getattr(content, "_on_shown", None) is None:
+    it is first shown (a :class:`~app.live.seams.ShownReporting`, the robot API's) goes
+    without its ``on_shown`` (its first use is reported back, and the original here is told)."""
+    if not isinstance(content, ShownReporting) or content.on_shown is None:
         return content
     c = copy.copy(content)
-    c._on_shown = None
+    c.on_shown = None
     return c
 
 
@@ -515,15 +509,14 @@ class _SlotOutput:
             img = img[:, :, None]
         np.copyto(self.slots[slot], img)
         p = self.pipeline
-        fs = p.shown_frameset if p is not None else None
-        stats = None
-        if p is not None:     # the stage times so far (this frame's are added once show returns)
-            s = p.stats()
-            stats = {"stages_ms": s["stages_ms"], "last_error": s["last_error"]}
-        surface = _shrunk(p.surface_mm, self.surface_max_w) if p is not None else None
-        warper = p.warper if p is not None else None
-        self.send(("shown", (slot, getattr(fs, "fid", None), p.shown_coarse if p is not None else None,
-                             getattr(warper, "coarse_plane", None), surface, stats)))
+        if p is None:         # (a frame shown before the pipeline is made: nothing goes with it)
+            self.send(("shown", (slot, None, None, None, None, None)))
+            return
+        fs = p.shown_frameset           # a _Depth (or None before the first frame)
+        s = p.stats()                   # the stage times so far (this frame's are added once show returns)
+        stats = {"stages_ms": s["stages_ms"], "last_error": s["last_error"]}
+        self.send(("shown", (slot, fs.fid if fs is not None else None, p.shown_coarse, p.warper.coarse_plane,
+                             _shrunk(p.surface_mm, self.surface_max_w), stats)))
 
 
 def _shrunk(surface, max_w):
@@ -570,7 +563,8 @@ def _serve(conn, path: str, size, cal, freeze: bool, settings: dict) -> None:  #
         out.surface_max_w = settings.get("surface_max_w")
         report = lambda cid: send(("content_used", cid))  # noqa: E731
         cid, c = content
-        pipe = LivePipeline(source, out, cal, _Told(cid, c, report), method=settings["method"],
+        pipe = LivePipeline(source, out, cal, _Told(cid, c, report), refiner=settings["refiner"].build(),
+                            method=settings["method"],
                             view=settings["view"], px_per_mm=settings["px_per_mm"],
                             on_disconnect=settings["on_disconnect"], freeze_surface=freeze,
                             window=settings["window"])

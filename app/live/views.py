@@ -73,7 +73,7 @@ class Views:
 
 
 class ViewFeeder:
-    """Prepares :class:`Views` from ``output`` (a :class:`ui.pages.live.LiveOutput`:
+    """Prepares :class:`Views` from ``output`` (a :class:`app.live.output.LiveOutput`:
     ``peek`` and ``fresh``) and ``pipeline`` (``last_frameset``, ``surface_mm``; None:
     the projector frame only).
 

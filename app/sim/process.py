@@ -17,6 +17,8 @@ import threading
 
 import numpy as np
 
+from app.devices.base import check_projector_frame
+
 
 def _serve(conn, surface_spec: str, scale: float, seed: int) -> None:  # in the child
     from app.system.threads import lower_process
@@ -54,12 +56,9 @@ def _serve(conn, surface_spec: str, scale: float, seed: int) -> None:  # in the 
 
 
 def _build(surface_spec: str, scale: float, seed: int):
-    from app.sim import RigConfig, VirtualRig, load_surface
+    from app.sim import make_rig
 
-    cfg = RigConfig(seed=seed)
-    if scale != 1.0:
-        cfg = cfg.scaled(scale)
-    return VirtualRig(load_surface(surface_spec), cfg)
+    return make_rig(surface_spec, scale, seed)
 
 
 class RigProcessSource:
@@ -92,12 +91,12 @@ class RigProcessSource:
             raise RuntimeError(f"the virtual rig process failed: {msg}")
 
     def show_projector(self, image: np.ndarray) -> None:
-        """The rig's projector shows ``image`` from the next read on (checked like the rig does)."""
-        img = np.asarray(image)
-        w, h = self.twin.projector.size
-        if img.dtype != np.uint8 or img.shape[:2] != (h, w):
-            raise ValueError(f"projector image must be uint8 of shape ({h}, {w}) or ({h}, {w}, 3), "
-                             f"got {img.dtype} {img.shape}")
+        """The rig's projector shows ``image`` from the next read on (checked like the rig does).
+
+        The rendering rig's projector input, a sink (``sink(image)``) for the session's
+        outputs (:class:`ui.controller.ProjectorTee`, :class:`app.live.output.LiveOutput`),
+        not an output of its own: the frame travels to the child with the next read."""
+        img = check_projector_frame(image, self.twin.projector.size)
         img = np.array(img, copy=True, order="C")  # the caller may reuse its buffer once this returns
         with self._lock:
             self._pending = img

@@ -9,7 +9,7 @@ import pytest
 from app.content import GridContent, Symbol, SymbolScene
 from app.devices.base import DeviceDisconnected, FrameSet
 from app.live.pipeline import LivePipeline
-from app.sim import RigConfig, VirtualRig
+from app.sim import make_rig
 from app.surface.area import detect_projection_area
 from app.warp.geometry import invert_T, transform
 
@@ -18,7 +18,7 @@ SCALE = 0.25
 
 @pytest.fixture(scope="module")
 def setup():
-    rig = VirtualRig("plane", RigConfig(seed=2).scaled(SCALE))
+    rig = make_rig("plane", SCALE, 2)
     cal = rig.truth.calibration()
     area = detect_projection_area(rig.camera, rig.projector, cal)
     return rig, cal, area

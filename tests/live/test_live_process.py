@@ -44,10 +44,10 @@ class Keep:
 
 @pytest.fixture(scope="module")
 def setup():
-    from app.sim import RigConfig, VirtualRig, load_surface
+    from app.sim import make_rig
     from app.surface.area import detect_projection_area
 
-    rig = VirtualRig(load_surface("wavy"), RigConfig(seed=0).scaled(0.25))
+    rig = make_rig("wavy", 0.25)
     cal = rig.truth.calibration()
     detect_projection_area(rig.camera, rig.projector, cal)
     return rig, cal, rig.camera.read()
@@ -214,3 +214,30 @@ def test_bad_arguments_are_refused_here(setup):
                         view=Perspective((0.0, 0.0, 500.0)))
     with pytest.raises(ValueError, match="on_disconnect"):
         ProcessPipeline(Replay(fs), Keep(rig.projector.size), cal, GridContent(), on_disconnect="explode")
+
+
+def test_the_child_refines_with_the_refiner_given(setup):
+    """The operator's refiner, not the default one, runs in the child: its surface and
+    frames are those of the pipeline run here with that refiner, and not the default's."""
+    from app.surface.refine import DepthRefiner
+
+    rig, cal, fs = setup
+    chosen = dict(sigma_px=9.0, edge_mm=None, temporal_frames=1)     # far from the default's smoothing
+    here = Keep(rig.projector.size)
+    p1 = LivePipeline(Replay(fs), here, cal, GridContent(spacing_mm=50.0), refiner=DepthRefiner("default", **chosen))
+    for _ in range(3):
+        assert p1.step()
+    default = LivePipeline(Replay(fs), Keep(rig.projector.size), cal, GridContent(spacing_mm=50.0))
+    for _ in range(3):
+        assert default.step()
+    p2, out = run_child(setup, GridContent(spacing_mm=50.0), 3, refiner=DepthRefiner("default", **chosen))
+    p2.stop()
+    assert p2.refiner.params["sigma_px"] == 9.0
+    assert p2.depth_roi == tuple(p1.depth_roi)
+    np.testing.assert_allclose(p2.surface_mm, p1.surface_mm, atol=0.01)
+    for a, b in zip(out.frames[:3], here.frames):
+        assert np.array_equal(a, b)
+    # and the default refiner gives another surface (and other frames): the child did not run it
+    assert p1.surface_mm.shape == default.surface_mm.shape
+    assert np.abs(p2.surface_mm - default.surface_mm).max() > 0.5
+    assert not np.array_equal(out.frames[2], default.projector.frames[2])

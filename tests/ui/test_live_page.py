@@ -300,6 +300,25 @@ def test_the_camera_going_away_is_said_and_the_last_image_stays(qtbot, win, monk
     page.stop()
 
 
+@pytest.mark.parametrize("in_child", [True, False], ids=["pipeline-process", "pipeline-threads"])
+def test_live_refines_with_the_pages_refiner_in_either_mode(qtbot, win, in_child):
+    """The page's refiner (``refiner_spec``) is the one the pipeline runs, in a child
+    process too (which builds it from the spec: tests/live/test_live_process.py)."""
+    from app.live.seams import RefinerSpec
+    from app.surface.refine import DepthRefiner
+
+    page = win.live_page
+    page.pipeline_in_child = in_child
+    page.refiner_spec = RefinerSpec(DepthRefiner, "default", {"sigma_px": 9.0, "edge_mm": None})
+    start(qtbot, page, frames=2)
+    r = page.pipeline.refiner
+    assert isinstance(r, DepthRefiner) and r.params["sigma_px"] == 9.0 and r.params["edge_mm"] is None
+    page.stop()
+    start(qtbot, page, frames=1)
+    assert page.pipeline.refiner is not r          # each start: a fresh one (no temporal state carried over)
+    page.stop()
+
+
 def test_a_pipeline_process_that_cannot_start_is_said_and_the_preview_resumes(qtbot, win, monkeypatch):
     import app.live.process as lp
 

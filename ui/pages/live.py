@@ -45,6 +45,7 @@ from PySide6.QtWidgets import (QCheckBox, QComboBox, QDoubleSpinBox, QFileDialog
 
 from app.content.dots import DotsGrid, dots_lattice
 from app.live.output import LiveOutput
+from app.live.seams import Pipeline, RefinerSpec
 from app.session import Event, Session, StepStatus
 from ui.controller import DeviceController, fit_1to1
 from ui.pages.devices import DEPTH_RANGE_MM
@@ -74,7 +75,11 @@ class LivePage(QWidget):
         super().__init__(parent)
         self.session = session
         self.controller = controller
-        self.pipeline = None
+        self.pipeline: Pipeline | None = None
+        #: the depth refinement Live runs with (:class:`app.live.seams.RefinerSpec`: kind, mode,
+        #: parameters): each start builds a fresh refiner from it, and the pipeline refines
+        #: with it in either mode (in the child process too)
+        self.refiner_spec = RefinerSpec.default()
         #: the pipeline's work in a child process (:class:`app.live.process.ProcessPipeline`:
         #: its threads never hold the GUI process's GIL); False: on threads of this process
         self.pipeline_in_child = True
@@ -313,7 +318,7 @@ class LivePage(QWidget):
             LivePipeline, {})
         try:
             pipe = kind(self.controller.device.source, self.output, self.session.calibration, self.content,
-                        method=self.method.currentText(), view=self.view_model(),
+                        refiner=self.refiner_spec.build(), method=self.method.currentText(), view=self.view_model(),
                         freeze_surface=self.freeze.isChecked(), **extra)
             warper, grid = pipe.warper, pipe.grid
             # the map that made each frame travels with it (read on the show thread, inside show)
