@@ -62,3 +62,25 @@ def grid_pattern(size: tuple[int, int], step_px: int = 60, thickness: int = 3) -
         cv2.line(img, (0, y), (w - 1, y), (255, 255, 255), thickness)
     cv2.circle(img, (w // 2, h // 2), min(w, h) // 4, (60, 200, 255), thickness * 2)
     return img
+
+
+def fit_1to1(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``image`` placed pixel for pixel at the top-left of a black (h, w) frame
+    (cropped where larger): the projector window never resamples."""
+    w, h = size
+    if image.shape[1] == w and image.shape[0] == h:
+        return image
+    out = np.zeros((h, w) + image.shape[2:], np.uint8)
+    hh, ww = min(h, image.shape[0]), min(w, image.shape[1])
+    out[:hh, :ww] = image[:hh, :ww]
+    return out
+
+
+def grid_test_pattern(size: tuple[int, int]) -> np.ndarray:
+    """The test pattern: one-pixel lines every 40 px, three-pixel lines every 200 px,
+    a circle in the middle (distortion and pixel exactness show at a glance)."""
+    w, h = size
+    img = grid_pattern((w, h), step_px=200, thickness=3)
+    img[:, ::40] = 255
+    img[::40, :] = 255
+    return img

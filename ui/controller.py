@@ -4,88 +4,16 @@ projector). Views talk to it through signals; it never touches their widgets."""
 
 from __future__ import annotations
 
-import threading
-
 import numpy as np
 from PySide6.QtCore import QObject, Signal
 from PySide6.QtGui import QGuiApplication
 
-from app.devices.base import check_projector_frame
-from app.session import DeviceChoice, Session, StepStatus
-from app.viz import grid_pattern
+from app.live.output import ProjectorTee
 from app.rigs.choice import OpenDevice, open_device
+from app.session import DeviceChoice, Session, StepStatus
+from app.viz import grid_test_pattern
 from ui.projector_window import ProjectorWindow
 from ui.workers import FramePump, Worker, favour_gui_thread
-
-
-def fit_1to1(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """``image`` placed pixel for pixel at the top-left of a black (h, w) frame
-    (cropped where larger): the projector window never resamples."""
-    w, h = size
-    if image.shape[1] == w and image.shape[0] == h:
-        return image
-    out = np.zeros((h, w) + image.shape[2:], np.uint8)
-    hh, ww = min(h, image.shape[0]), min(w, image.shape[1])
-    out[:hh, :ww] = image[:hh, :ww]
-    return out
-
-
-def grid_test_pattern(size: tuple[int, int]) -> np.ndarray:
-    """The test pattern: one-pixel lines every 40 px, three-pixel lines every 200 px,
-    a circle in the middle (distortion and pixel exactness show at a glance)."""
-    w, h = size
-    img = grid_pattern((w, h), step_px=200, thickness=3)
-    img[:, ::40] = 255
-    img[::40, :] = 255
-    return img
-
-
-class ProjectorTee:
-    """The session's :class:`~app.devices.base.ProjectorOutput`: frames go to the
-    projector window (if open) and, with the virtual rig, to the rig's projector.
-
-    ``size`` is the projector's resolution: the rig's with the virtual rig, else the
-    window's. The window shows a frame of another size 1:1 at its top-left.
-    The rig's projector is fed through ``sink`` (the rig process takes the frame
-    with its next read) or, for a rig in this process, on the frame pump's thread
-    (the rig is not shared between threads) via :meth:`apply_pending`.
-
-    Its own job, beside :class:`app.live.output.LiveOutput` (which Live shows to, and
-    which feeds the same ``sink``): the one output of the session's devices outside
-    Live (test pattern, blank, the calibration steps), fanned out to both projectors,
-    with the projector's size.
-    """
-
-    def __init__(self, window: ProjectorWindow | None, rig=None, sink=None) -> None:
-        self.window = window
-        self.rig = rig
-        self.sink = sink
-        self._pending: np.ndarray | None = None
-        self._lock = threading.Lock()
-
-    @property
-    def size(self) -> tuple[int, int]:
-        if self.rig is not None:
-            return tuple(self.rig.projector.size)
-        if self.window is not None and self.window.size != (0, 0):
-            return self.window.size
-        return (0, 0)
-
-    def show(self, image: np.ndarray) -> None:
-        img = check_projector_frame(image, self.size)
-        if self.window is not None and self.window.is_open():
-            self.window.show(fit_1to1(img, self.window.size))
-        if self.sink is not None:
-            self.sink(img)
-        elif self.rig is not None:
-            with self._lock:
-                self._pending = img.copy()
-
-    def apply_pending(self) -> None:
-        with self._lock:
-            img, self._pending = self._pending, None
-        if img is not None:
-            self.rig.projector.show(img)
 
 
 class DeviceController(QObject):

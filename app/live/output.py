@@ -1,4 +1,5 @@
-"""Where the live pipeline's frames go: :class:`LiveOutput`, a
+"""Where projector frames go: :class:`ProjectorTee`, the session's output outside Live
+(test pattern, blank, the calibration steps), and :class:`LiveOutput`, the live pipeline's: a
 :class:`~app.live.seams.BlankableOutput` (a :class:`~app.devices.base.ProjectorOutput`
 that can go black) that keeps the newest frame for the projector window and the
 views, and hands every frame to a sink (the virtual rig's projector, or the headless
@@ -11,6 +12,7 @@ import threading
 import numpy as np
 
 from app.devices.base import check_projector_frame
+from app.viz import fit_1to1
 
 
 class LiveOutput:
@@ -107,3 +109,53 @@ class LiveOutput:
         with self._lock:
             self._peeked = self._latest
             return self._seq, self._latest, self._latest_tag
+
+
+class ProjectorTee:
+    """The session's :class:`~app.devices.base.ProjectorOutput`: frames go to the
+    projector window (``window``: ``size``, ``is_open()``, ``show(frame)``; the GUI's
+    :class:`~ui.projector_window.ProjectorWindow`, if open) and, with the virtual rig,
+    to the rig's projector.
+
+    ``size`` is the projector's resolution: the rig's with the virtual rig, else the
+    window's. The window shows a frame of another size 1:1 at its top-left.
+    The rig's projector is fed through ``sink`` (the rig process takes the frame
+    with its next read) or, for a rig in this process, on the frame pump's thread
+    (the rig is not shared between threads) via :meth:`apply_pending`.
+
+    Its own job, beside :class:`app.live.output.LiveOutput` (which Live shows to, and
+    which feeds the same ``sink``): the one output of the session's devices outside
+    Live (test pattern, blank, the calibration steps), fanned out to both projectors,
+    with the projector's size.
+    """
+
+    def __init__(self, window=None, rig=None, sink=None) -> None:
+        self.window = window
+        self.rig = rig
+        self.sink = sink
+        self._pending: np.ndarray | None = None
+        self._lock = threading.Lock()
+
+    @property
+    def size(self) -> tuple[int, int]:
+        if self.rig is not None:
+            return tuple(self.rig.projector.size)
+        if self.window is not None and self.window.size != (0, 0):
+            return self.window.size
+        return (0, 0)
+
+    def show(self, image: np.ndarray) -> None:
+        img = check_projector_frame(image, self.size)
+        if self.window is not None and self.window.is_open():
+            self.window.show(fit_1to1(img, self.window.size))
+        if self.sink is not None:
+            self.sink(img)
+        elif self.rig is not None:
+            with self._lock:
+                self._pending = img.copy()
+
+    def apply_pending(self) -> None:
+        with self._lock:
+            img, self._pending = self._pending, None
+        if img is not None:
+            self.rig.projector.show(img)

@@ -120,7 +120,7 @@ def test_the_outputs_are_projector_outputs(rig_cal):
 
 
 def test_the_guis_outputs_are_projector_outputs(qapp):
-    from ui.controller import ProjectorTee
+    from app.live.output import ProjectorTee
     from ui.projector_window import ProjectorWindow
 
     win = ProjectorWindow(size=(64, 48))

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from app.sim import make_rig
-from ui.controller import grid_test_pattern
+from app.viz import grid_test_pattern
 from app.sim.process import RigProcessSource
 
 

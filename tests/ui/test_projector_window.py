@@ -18,7 +18,8 @@ import pytest
 from PySide6.QtCore import Qt
 from PySide6.QtWidgets import QApplication
 
-from ui.controller import ProjectorTee, fit_1to1, grid_test_pattern
+from app.live.output import ProjectorTee
+from app.viz import fit_1to1, grid_test_pattern
 from ui.projector_window import ProjectorWindow
 
 REPO = Path(__file__).resolve().parents[2]

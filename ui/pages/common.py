@@ -14,7 +14,8 @@ from app.calibrate.jobs import exclusive_job
 from app.live.output import LiveOutput
 from app.session import Session
 from calibration.errors import CalibrationError
-from ui.controller import DeviceController, fit_1to1
+from app.viz import fit_1to1
+from ui.controller import DeviceController
 from ui.workers import Worker
 
 DEFAULT_BOARD = "chess:9x6:18"

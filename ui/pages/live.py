@@ -47,7 +47,8 @@ from app.content.dots import DotsGrid, dots_lattice
 from app.live.output import LiveOutput
 from app.live.seams import Pipeline, RefinerSpec
 from app.session import Event, Session, StepStatus
-from ui.controller import DeviceController, fit_1to1
+from app.viz import fit_1to1
+from ui.controller import DeviceController
 from ui.pages.devices import DEPTH_RANGE_MM
 from app.live.views import CAMERA_VIEW_MAX_W, DEPTH_VIEW_MAX_W, PROJECTOR_VIEW_MAX_W
 from ui.workers import favour_gui_thread
