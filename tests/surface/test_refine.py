@@ -202,7 +202,7 @@ def test_bench_refine_command(tmp_path, capsys):
     assert main(args + ["--json", "--data", str(tmp_path / "absent")]) == 2
     assert main(["bench-refine", "--surfaces", "sphere"]) == 2
     assert "unknown surface" in capsys.readouterr().err
-    from app.cli.refine import bench_rig
+    from app.bench.refine import bench_rig
 
     res = bench_rig(("plane",), n=2, scale=0.25, with_librealsense=False)
     r = res["plane"]

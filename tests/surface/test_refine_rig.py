@@ -4,7 +4,7 @@ side by side with the paper's mode and librealsense's own filter chain."""
 import numpy as np
 import pytest
 
-from app.cli.refine import bench_cleargrasp, bench_rig, CLEARGRASP
+from app.bench.refine import bench_cleargrasp, bench_rig, CLEARGRASP
 
 
 def _librealsense_available() -> bool:
