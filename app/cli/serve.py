@@ -108,7 +108,7 @@ def run(args) -> int:
     if rig.projector is None:
         rig.source.close()
         return fail("a real camera projects through a screen: add --projector-screen INDEX|NAME (runs the GUI)")
-    from app.rigs.open import calibration_device_warning
+    from app.rigs.match import calibration_device_warning
     ident = getattr(rig.source, "identity", None)
     warning = calibration_device_warning(cal, ident) if ident is not None else None
     if warning:

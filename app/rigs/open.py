@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass
 
-from app.devices.base import DeviceIdentity, FrameSource, ProjectorOutput
+from app.devices.base import FrameSource, ProjectorOutput
 from app.devices.spec import RIG_HELP, RigSpec
 
 
@@ -92,23 +92,6 @@ def _open_sim(surface, scale, seed, sim_config, message, fell_back=False) -> Ope
 
     rig = make_rig(surface, scale, seed, config=sim_config)
     return OpenedRig(rig.camera, rig.projector, "sim", message, rig=rig, fell_back=fell_back)
-
-
-def calibration_device_warning(calibration, identity: DeviceIdentity) -> str | None:
-    """A warning when ``calibration`` was made with another camera than ``identity``
-    (by serial), else None. A virtual-rig calibration used with a real camera (or the
-    reverse) is warned about too."""
-    dev = getattr(calibration, "device", None) or {}
-    cal_serial = str(dev.get("serial", "") or "")
-    cal_kind = str(dev.get("kind", "") or "")
-    if not cal_serial:
-        return (f"the calibration does not say which camera it was made with; check that it belongs to "
-                f"{identity.name} {identity.serial}")
-    if cal_serial != identity.serial:
-        made = f"{dev.get('name', '') or cal_kind} {cal_serial}".strip()
-        return (f"the calibration was made with {made}, not with {identity.name} {identity.serial}: "
-                "recalibrate, or open the camera it belongs to")
-    return None
 
 
 def add_rig_arguments(parser: argparse.ArgumentParser, default: str = "realsense") -> None:

@@ -8,7 +8,8 @@ import pytest
 
 from app.cli.main import main
 from app.devices import FrameSource, ProjectorOutput
-from app.rigs.open import RigSpec, calibration_device_warning, open_rig
+from app.rigs.match import calibration_device_warning
+from app.rigs.open import RigSpec, open_rig
 from app.devices.realsense import RealSenseUnavailable
 from app.devices.realsense.source import NoDevice, list_devices
 from app.devices.base import DeviceIdentity
