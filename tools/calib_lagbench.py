@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     s.set_current_step("live")
     live = win.live_page
     live.verify()
-    spin(cond=lambda: live._verify_worker is None)
+    spin(cond=lambda: not live.verifying)
     verify = live.verify_result.summary if live.verify_result is not None else {}
     res = {"idle": {"worst_ms": round(idle.worst_ms, 1), "p99_ms": round(idle.percentile_ms(99), 1)}}
     for kind, rr in runs.items():

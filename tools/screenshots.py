@@ -119,16 +119,16 @@ def main(argv: list[str] | None = None) -> int:
             from app.content import Symbol, SymbolScene
 
             lp = win.live_page
-            W, H = lp._area_size()
+            W, H = lp.area_size()
             lp.set_content(SymbolScene([Symbol("arrow", (W * 0.25, H * 0.5), 80.0, 30.0, (0, 255, 255)),
                                         Symbol("target", (W * 0.6, H * 0.55), 70.0, 0.0, (255, 255, 255)),
                                         Symbol("text", (W * 0.6, H * 0.2), 25.0, 0.0, (0, 255, 0), text="Omnisurface")]))
             win.live_page.start()
             spin_until(lambda: win.live_page.frames_shown >= 12)  # enough frames for the fps
-            win.live_page._pull()
+            win.live_page.pull_frames()
             win.live_page.stop()
             win.live_page.verify()
-            spin_until(lambda: win.live_page._verify_worker is None, timeout_s=300.0)
+            spin_until(lambda: not win.live_page.verifying, timeout_s=300.0)
             for _ in range(5):  # the Verify plot appeared: let the layout settle
                 app.processEvents()
             win.live_page.verify_item.autoRange()

@@ -76,7 +76,7 @@ def test_live_views_projector_depth_and_camera(qtbot, win):
     p = page.pipeline
     p.stop()  # the threads end; the last frame, frame set and surface stay
     page.feeder.prepare()  # the views' thread has seen the last of them (it may be behind by one)
-    page._pull()
+    page.pull_frames()
     out = page.output._latest
     assert np.array_equal(page.frame_item.image, out[..., ::-1])  # shown as RGB, not shrunk at this size
     fs = p.last_frameset

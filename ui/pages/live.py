@@ -232,7 +232,7 @@ class LivePage(QWidget):
         self.view.scene().sigMouseClicked.connect(self._clicked)
         self.timer = QTimer(self)
         self.timer.setInterval(15)
-        self.timer.timeout.connect(self._pull)
+        self.timer.timeout.connect(self.pull_frames)
         self._unsubscribe = session.subscribe(self._model_changed)
         self._content_mode = "grid"
         self._update()
@@ -245,7 +245,13 @@ class LivePage(QWidget):
         if ev.field in ("calibration", "steps"):
             self._update()
 
-    def _area_size(self):
+    @property
+    def verifying(self) -> bool:
+        """A Verify run is in progress."""
+        return self._verify_worker is not None
+
+    def area_size(self):
+        """(width, height) of the calibration's correction area in mm, or None without one."""
         cal = self.session.calibration
         if cal is None or cal.projection_area is None:
             return None
@@ -253,7 +259,7 @@ class LivePage(QWidget):
 
     def _centre_eye(self) -> None:
         """The eye's default: above the middle of the correction area, 1 m out."""
-        size = self._area_size()
+        size = self.area_size()
         if size is None:
             return
         for sb, value in zip(self.eye, (size[0] / 2, size[1] / 2, 1000.0)):
@@ -373,7 +379,7 @@ class LivePage(QWidget):
             self._show_views()
             self.feeder = None
 
-    def _pull(self) -> None:
+    def pull_frames(self) -> None:
         """The GUI timer: the newest projector frame to the projector window; the views
         (prepared by the feeder's thread) to their image items, when they changed."""
         img = self.output.take() if self.output is not None else None
@@ -472,7 +478,7 @@ class LivePage(QWidget):
                 return
             self.set_content(content)
         elif key == "dots":
-            size = self._area_size()
+            size = self.area_size()
             if size is None:
                 self.note.setText("the dots grid needs a calibration with a projection area")
                 self.content_combo.setCurrentIndex(self.content_combo.findData(self._content_mode))
@@ -646,7 +652,7 @@ class LivePage(QWidget):
         self._verify_worker = None
         if self._verify_route == "camera":
             self.timer.stop()
-            self._pull()  # the last frame it showed
+            self.pull_frames()  # the last frame it showed
             self._stop_feeder()
             self.controller.resume_preview()
             if self._verify_resume_live:
