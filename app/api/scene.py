@@ -11,11 +11,11 @@ Time is the caller's (``now``, seconds of a monotonic clock), so TTL, heartbeat 
 blink logic are tested without sleeping.
 
 Rendering (:meth:`RobotScene.render`): the background (image or black), the steady
-symbols (cached per scene version), then the blinking symbols whose phase is on.
-Every shape is rasterised only over its part inside the correction area (clipped),
-4x supersampled when that part is small and with OpenCV's anti-aliased fill when it
-is large, so the cost of one symbol is bounded by the content size whatever its
-coordinates.
+symbols (cached per scene version), then the blinking symbols whose phase is on. The
+pixels are drawn by the one symbol renderer of :mod:`app.content.render` (an arrow
+placed here is a :class:`app.content.Symbol`, drawn exactly as the operator's); this
+module keeps what is the robot's: validation, the robot frame, owners, time-to-live,
+blink, the drawing budget (:func:`footprint_px`) and error isolation.
 """
 
 from __future__ import annotations
@@ -30,22 +30,11 @@ import cv2
 import numpy as np
 
 from app.api.schema import LIMITS, RequestError
-from app.content.render import ImageContent, load_symbol
+from app.content.render import ImageContent, Symbol, draw_image, draw_polygon, draw_symbol
 
-SS = 4
-SS_MAX_PIXELS = 16_384         # supersample shapes whose clipped box is at most this many content px (128^2)
 #: a scene may cover the correction area at most this many times over (sum of the symbols'
 #: clipped boxes): the bound on the time one scene takes to draw
 DRAW_BUDGET_AREAS = 24.0
-
-
-def _composite(img: np.ndarray, mask: np.ndarray, x0: int, y0: int, color) -> None:
-    """Blend ``color`` into ``img`` through float ``mask`` (0..1) placed at (x0, y0) (in bounds)."""
-    h, w = mask.shape
-    roi = img[y0:y0 + h, x0:x0 + w]
-    solid = np.empty_like(roi)
-    solid[:] = color
-    roi[:] = cv2.blendLinear(roi, solid, 1.0 - mask, mask)
 
 
 def footprint_px(p: "Prepared", grid) -> float:
@@ -132,6 +121,7 @@ class Prepared:
     image: np.ndarray | None = None
     blink_hz: float = 0.0
     ttl_s: float | None = None
+    symbol: Symbol | None = None           # arrow, stop, target, outline, text: the content symbol drawn
 
     @property
     def tip_mm(self) -> np.ndarray:
@@ -182,136 +172,30 @@ def prepare(spec: dict, T_plane_robot: np.ndarray | None = None) -> Prepared:
         if not isinstance(s, list):          # width given: keep the image's aspect
             wh = (wh[0], wh[0] * image.shape[0] / image.shape[1])
     ttl = spec.get("ttl_s")
-    return Prepared(kind=kind, spec=spec, center_mm=np.asarray(center, np.float64), wh_mm=wh, rotation_deg=rot,
-                    bgr=hex_to_bgr(spec.get("color")), points_mm=points, image=image,
-                    blink_hz=float(spec.get("blink_hz", 0.0)), ttl_s=float(ttl) if ttl is not None else None)
+    center = np.asarray(center, np.float64)
+    bgr = hex_to_bgr(spec.get("color"))
+    symbol = None
+    if kind not in ("polygon", "image"):
+        try:
+            symbol = Symbol(kind, (float(center[0]), float(center[1])), wh, rot, bgr, spec.get("text", ""))
+        except ValueError as exc:
+            raise RequestError(str(exc), status=422) from None
+    return Prepared(kind=kind, spec=spec, center_mm=center, wh_mm=wh, rotation_deg=rot, bgr=bgr, points_mm=points,
+                    image=image, blink_hz=float(spec.get("blink_hz", 0.0)),
+                    ttl_s=float(ttl) if ttl is not None else None, symbol=symbol)
 
 
-# --- drawing (clipped to the content) --------------------------------------------------------
-
-def _clip_box(pts_px: np.ndarray, w: int, h: int, pad: float = 2.0):
-    x0 = max(0, int(math.floor(pts_px[:, 0].min() - pad)))
-    y0 = max(0, int(math.floor(pts_px[:, 1].min() - pad)))
-    x1 = min(w, int(math.ceil(pts_px[:, 0].max() + pad)) + 1)
-    y1 = min(h, int(math.ceil(pts_px[:, 1].max() + pad)) + 1)
-    return (x0, y0, x1, y1) if x1 > x0 and y1 > y0 else None
-
-
-def _mask_polys(box, polys, thickness_px: float | None = None, closed: bool = True) -> np.ndarray:
-    """Float mask over ``box`` of ``polys`` [(op, (n, 2) content px)]: filled, or
-    stroked ``thickness_px`` wide; supersampled when the box is small."""
-    x0, y0, x1, y1 = box
-    w, h = x1 - x0, y1 - y0
-    ss = SS if w * h <= SS_MAX_PIXELS else 1
-    line = cv2.LINE_8 if ss > 1 else cv2.LINE_AA
-    m = np.zeros((h * ss, w * ss), np.uint8)
-    for op, p in polys:
-        q = ((p - [x0, y0]) + 0.5) * ss - 0.5
-        q = np.clip(np.round(q * 16), -2**26, 2**26).astype(np.int32)
-        if thickness_px is None:
-            cv2.fillPoly(m, [q], 255 if op == "fill" else 0, line, shift=4)
-        else:
-            cv2.polylines(m, [q], closed, 255, max(1, int(round(thickness_px * ss))), line, shift=4)
-    if ss > 1:
-        m = cv2.resize(m, (w, h), interpolation=cv2.INTER_AREA)
-    return m.astype(np.float32) * (1.0 / 255.0)
-
-
-def _rot(deg: float) -> np.ndarray:
-    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
-    return np.array([[c, -s], [s, c]])
-
+# --- drawing (by the content renderer) ------------------------------------------------------
 
 def draw(img: np.ndarray, grid, p: Prepared) -> None:
     """Draw one prepared symbol onto the content image (BGR uint8, ``grid``'s size)."""
-    H, W = img.shape[:2]
-    sx, _ = grid.scale
-    if p.kind in ("arrow", "stop", "target", "outline"):
-        R = _rot(p.rotation_deg)
-        polys = [(layer["op"], grid.plane_to_px(np.asarray(layer["polygon"], np.float64) * p.wh_mm @ R.T
-                                                + p.center_mm))
-                 for layer in load_symbol(p.kind)["layers"]]
-        box = _clip_box(np.concatenate([q for _, q in polys]), W, H)
-        if box is not None:
-            _composite(img, _mask_polys(box, polys), box[0], box[1], p.bgr)
+    if p.symbol is not None:
+        draw_symbol(img, grid, p.symbol)
     elif p.kind == "polygon":
-        q = grid.plane_to_px(p.points_mm)
-        filled = bool(p.spec.get("filled", False))
-        lw = float(p.spec.get("line_mm", 3.0)) * sx
-        box = _clip_box(q, W, H, pad=2.0 + lw)
-        if box is not None:
-            _composite(img, _mask_polys(box, [("fill", q)], None if filled else lw), box[0], box[1], p.bgr)
-    elif p.kind == "text":
-        _draw_text(img, grid, p)
+        line_mm = None if p.spec.get("filled", False) else float(p.spec.get("line_mm", 3.0))
+        draw_polygon(img, grid, p.points_mm, p.bgr, line_mm)
     elif p.kind == "image":
-        _draw_image(img, grid, p)
-
-
-def _affine_into(img, grid, src: np.ndarray, p: Prepared, src_box_wh, color=None) -> None:
-    """Warp ``src`` (its box ``src_box_wh`` px centred on ``p.center_mm``, ``p.wh_mm`` mm,
-    rotated) into the clipped part of the content, and composite it."""
-    H, W = img.shape[:2]
-    sx, sy = grid.scale
-    bw, bh = src_box_wh
-    # content px of source px: scale to mm, rotate (plane y up = content rows down), translate
-    a = math.radians(p.rotation_deg)
-    kx, ky = p.wh_mm[0] * sx / bw, p.wh_mm[1] * sy / bh
-    c, s = math.cos(a), math.sin(a)
-    A = np.array([[c * kx, s * ky], [-s * kx, c * ky]])
-    centre = grid.plane_to_px(p.center_mm)
-    half = np.array([(bw - 1) / 2.0, (bh - 1) / 2.0])
-    corners = (np.array([[0, 0], [bw, 0], [bw, bh], [0, bh]], np.float64) - half) @ A.T + centre
-    box = _clip_box(corners, W, H)
-    if box is None:
-        return
-    x0, y0, x1, y1 = box
-    M = np.hstack([A, (centre - [x0, y0] - A @ half)[:, None]])
-    size = (x1 - x0, y1 - y0)
-    if color is not None:         # src is a coverage mask
-        mask = cv2.warpAffine(src, M, size, flags=cv2.INTER_LINEAR).astype(np.float32) * (1.0 / 255.0)
-        _composite(img, mask, x0, y0, color)
-        return
-    warped = cv2.warpAffine(src, M, size, flags=cv2.INTER_LINEAR)
-    cover = cv2.warpAffine(np.full(src.shape[:2], 255, np.uint8), M, size, flags=cv2.INTER_LINEAR)
-    roi = img[y0:y1, x0:x1]
-    a_ = cover.astype(np.float32) * (1.0 / 255.0)
-    roi[:] = cv2.blendLinear(roi, warped, 1.0 - a_, a_)
-
-
-def _draw_text(img, grid, p: Prepared) -> None:
-    text = p.spec["text"]
-    sx, sy = grid.scale
-    cap_px = p.wh_mm[1] * sy
-    # the glyph canvas at up to 4x the content resolution, at most 96 px per cap height
-    canvas_cap = float(min(96.0, max(8.0, cap_px * SS)))
-    font = cv2.FONT_HERSHEY_SIMPLEX
-    scale = canvas_cap / 22.0          # Hershey simplex cap height is about 22 px at scale 1
-    thick = max(1, int(round(scale * 2.2)))
-    (tw, th), base = cv2.getTextSize(text, font, scale, thick)
-    pad = thick + 2
-    canvas = np.zeros((th + base + 2 * pad, tw + 2 * pad), np.uint8)
-    cv2.putText(canvas, text, (pad, pad + th), font, scale, 255, thick, cv2.LINE_AA)
-    if canvas_cap > 1.5 * cap_px:      # shrinking: pre-reduce with area averaging (anti-aliased)
-        k = cap_px / canvas_cap * 1.5
-        nw, nh = max(1, int(round(canvas.shape[1] * k))), max(1, int(round(canvas.shape[0] * k)))
-        k = nh / canvas.shape[0]
-        canvas = cv2.resize(canvas, (nw, nh), interpolation=cv2.INTER_AREA)
-        canvas_cap *= k
-    ch, cw = canvas.shape
-    mm_per_canvas_px = p.wh_mm[1] / canvas_cap
-    q = Prepared(p.kind, p.spec, p.center_mm, (cw * mm_per_canvas_px, ch * mm_per_canvas_px), p.rotation_deg, p.bgr)
-    _affine_into(img, grid, canvas, q, (cw, ch), color=p.bgr)
-
-
-def _draw_image(img, grid, p: Prepared) -> None:
-    src = p.image
-    sx, sy = grid.scale
-    w_px, h_px = p.wh_mm[0] * sx, p.wh_mm[1] * sy
-    ih, iw = src.shape[:2]
-    if w_px < iw or h_px < ih:         # shrinking: area-average first, then a near-1:1 warp
-        src = cv2.resize(src, (max(1, int(round(min(iw, w_px)))), max(1, int(round(min(ih, h_px))))),
-                         interpolation=cv2.INTER_AREA)
-    _affine_into(img, grid, src, p, (src.shape[1], src.shape[0]))
+        draw_image(img, grid, p.image, p.center_mm, p.wh_mm, p.rotation_deg)
 
 
 # --- the scene -----------------------------------------------------------------------------

@@ -181,3 +181,27 @@ def test_a_scene_too_heavy_to_draw_is_refused_whole():
         s.put(f"big{i}", {"kind": "stop", "position_mm": [150, 100], "size_mm": 5000}, "r", 0.0)
     with pytest.raises(RequestError, match="times over"):
         s.put("one-more", {"kind": "stop", "position_mm": [150, 100], "size_mm": 5000}, "r", 0.0)
+
+
+@pytest.mark.parametrize("kind", ["arrow", "stop", "target", "outline", "text"])
+def test_a_symbol_placed_by_the_operator_or_a_robot_is_the_same_pixels(kind):
+    """One renderer: the operator's Symbol in a SymbolScene and the robot API's symbol in the
+    plane frame (same position, size, rotation, colour) draw identical pixels."""
+    from app.content import Symbol, SymbolScene
+    grid = ContentGrid.for_area((300.0, 200.0), 3.7)          # a scale that is not a round number
+    text = "Pick 3 gy" if kind == "text" else ""
+    cases = [((120.3, 85.7), 60.0, 0.0), ((41.0, 150.2), (80.0, 35.0), 37.0), ((295.0, 5.0), 90.0, -121.5),
+             ((150.0, 100.0), 5.0, 200.0), ((-20.0, 210.0), 400.0, 12.0)]    # small, partly outside, huge
+    if kind == "text":
+        cases = [(p, s if np.isscalar(s) else s[1], r) for p, s, r in cases]
+    for pos, size, rot in cases:
+        operator = SymbolScene([Symbol(kind, pos, size, rot, (40, 200, 255), text)]).render(grid)
+        spec = {"kind": kind, "position_mm": list(pos), "size_mm": size if np.isscalar(size) else list(size),
+                "rotation_deg": rot, "color": "#ffc828"}
+        if text:
+            spec["text"] = text
+        s = RobotScene(grid=grid)
+        s.put("x", spec, "r", 0.0)
+        robot = s.render(grid, 0.0)
+        assert operator.max() > 0, (pos, size, rot)
+        assert np.array_equal(operator, robot), (kind, pos, size, rot)

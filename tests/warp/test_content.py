@@ -115,3 +115,21 @@ def test_content_from_json():
         content_from_json({"type": "video"})
     with pytest.raises(ValueError, match="colour"):
         Symbol("stop", (0, 0), 10, 0, (300, 0, 0))
+
+
+def test_geometry_far_outside_is_clipped_not_wrapped_or_dropped():
+    """Shapes are clipped to the content exactly: a zone or line reaching 10^9 mm away is
+    drawn like the same one ending just past the edge (no fixed-point wrap-around, no
+    shape dropped for being large)."""
+    from app.content import draw_polygon
+    far, near = np.zeros((500, 800, 3), np.uint8), np.zeros((500, 800, 3), np.uint8)
+    draw_polygon(far, GRID, [[20, 20], [1e9, 20], [1e9, 80], [20, 80]], (255, 255, 255))
+    draw_polygon(near, GRID, [[20, 20], [260, 20], [260, 80], [20, 80]], (255, 255, 255))
+    assert np.array_equal(far, near) and far[250, 799, 0] == 255 and far[250, 70, 0] == 0
+    far[:], near[:] = 0, 0
+    draw_polygon(far, GRID, [[30, 100], [1e9, 100]], (255, 255, 255), line_mm=2.0, closed=False)
+    draw_polygon(near, GRID, [[30, 100], [260, 100]], (255, 255, 255), line_mm=2.0, closed=False)
+    v = int(round(GRID.plane_to_px(np.array([0.0, 100.0]))[1]))
+    assert np.array_equal(far, near) and far[v, 799, 0] == 255 and far[v, 60, 0] == 0
+    big = SymbolScene([Symbol("stop", (100.0, 60.0), 1e7)]).render(GRID)     # covers everything
+    assert big.min() == 255
