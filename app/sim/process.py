@@ -94,7 +94,7 @@ class RigProcessSource:
         """The rig's projector shows ``image`` from the next read on (checked like the rig does).
 
         The rendering rig's projector input, a sink (``sink(image)``) for the session's
-        outputs (:class:`ui.controller.ProjectorTee`, :class:`app.live.output.LiveOutput`),
+        outputs (:class:`app.live.output.ProjectorTee`, :class:`app.live.output.LiveOutput`),
         not an output of its own: the frame travels to the child with the next read."""
         img = check_projector_frame(image, self.twin.projector.size)
         img = np.array(img, copy=True, order="C")  # the caller may reuse its buffer once this returns
