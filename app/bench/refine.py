@@ -141,6 +141,11 @@ def time_refine(make, frames: np.ndarray, reps: int = 40) -> float:
 CLEARGRASP = "depth-d435-cleargrasp"
 
 
+def default_cleargrasp_dir() -> Path:
+    """``../shared/data/depth-d435-cleargrasp`` beside the repository (it need not exist)."""
+    return Path(__file__).resolve().parents[2].parent / "shared" / "data" / CLEARGRASP
+
+
 def load_cleargrasp(data_dir: Path, frame: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(raw mm, opaque reference mm, transparent-object mask, K) of one ClearGrasp frame."""
     import cv2

@@ -6,8 +6,8 @@ import json
 import sys
 from pathlib import Path
 
-from app.bench.refine import (CLEARGRASP, bench_cleargrasp, bench_rig, methods, print_table, remap_floor_ms, rig_frames,
-                              time_refine)
+from app.bench.refine import (bench_cleargrasp, bench_rig, default_cleargrasp_dir, methods, print_table, remap_floor_ms,
+                              rig_frames, time_refine)
 
 
 def register(sub) -> None:
@@ -48,7 +48,7 @@ def dispatch(args) -> int:
             with_rs = False
     data = args.data
     if data is None:
-        data = Path(__file__).resolve().parents[2].parent / "shared" / "data" / CLEARGRASP
+        data = default_cleargrasp_dir()
     elif not Path(data).is_dir():
         print(f"omnisurface: error: {data} is not a folder", file=sys.stderr)
         return 2

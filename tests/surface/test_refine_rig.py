@@ -1,10 +1,12 @@
 """Refinement on the virtual rig (ground truth) and on real D435 frames (ClearGrasp),
 side by side with the paper's mode and librealsense's own filter chain."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from app.bench.refine import bench_cleargrasp, bench_rig, CLEARGRASP
+from app.bench.refine import CLEARGRASP, bench_cleargrasp, bench_rig, default_cleargrasp_dir
 
 
 def _librealsense_available() -> bool:
@@ -96,3 +98,10 @@ def test_cleargrasp_real_d435_frames(shared_data):
             rs = r["librealsense"]["opaque"]
             assert d["rmse_holes_mm"] < rs["rmse_holes_mm"], (frame, d, rs)
             assert d["rmse_valid_mm"] < rs["rmse_valid_mm"] + 0.05, (frame, d, rs)
+
+
+def test_bench_refine_finds_the_shared_data_by_default():
+    """``omnisurface bench-refine`` without ``--data`` reads ../shared/data beside the repository
+    (a move of the module once made it look one level too deep, and the real frames were skipped)."""
+    repo = Path(__file__).resolve().parents[2]
+    assert default_cleargrasp_dir() == repo.parent / "shared" / "data" / CLEARGRASP
