@@ -19,8 +19,8 @@ def _module_name(path: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
-def _sources():
-    for pkg in PACKAGES:
+def _sources(folders=PACKAGES):
+    for pkg in folders:
         files = sorted((REPO / pkg).rglob("*.py"))
         assert files, f"no sources found in {pkg}/"
         yield from files
@@ -89,8 +89,9 @@ def _our_private_defs() -> dict[str, set[str]]:
 
 
 def test_no_module_uses_another_modules_private_names():
+    """In the packages and in the developer tools (which use the packages as any client would)."""
     ours = _our_private_defs()
-    bad = {str(f.relative_to(REPO)): u for f in _sources() if (u := _private_uses(f, ours))}
+    bad = {str(f.relative_to(REPO)): u for f in _sources((*PACKAGES, "tools")) if (u := _private_uses(f, ours))}
     assert not bad, f"private names used across modules: {bad}"
 
 

@@ -67,16 +67,14 @@ def run(scale: float = 0.5, frames: int = 24, seed: int = 3, window: int = 8, k:
     rig = make_rig("wavy", scale, seed)
     unit = rig.config.depth_unit_mm
     truth = rig.truth.depth_mm()
-    roi = rig.truth.depth_valid() & (rig._depth_geom["proj_gain"] > 0)
+    roi = rig.truth.depth_valid() & rig.truth.projector_lit_depth()
     size = rig.projector.size
     black = np.zeros((size[1], size[0]), np.uint8)
     bright = content(size, 0)
 
     def frame(img):
         rig.projector.show(img)
-        d = rig.render_depth().astype(np.float32) * np.float32(unit)
-        rig._advance()        # depth only: the colour frame is not needed here
-        return d
+        return rig.read_depth().astype(np.float32) * np.float32(unit)   # depth only: no colour frame
 
     dark = [frame(black) for _ in range(frames)]
     raw = [frame(bright) for _ in range(frames)]

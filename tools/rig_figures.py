@@ -21,10 +21,10 @@ exact = rig.truth.depth_mm()
 v = depth > 0
 print(f"noise-free plane, depth vs exact: max {np.abs(depth - exact)[v].max():.4f} mm")
 for scale in (0.5, 1.0):
-    f, p = tp._dot_centroids(scale)
+    f, p = tp.dot_centroids(scale)
     print(f"dot centroid error at scale {scale}: max {np.linalg.norm(f - p, axis=1).max():.4f} px")
 for D in (500.0, 1000.0):
-    c = tp._straight_down_config(D)
+    c = tp.straight_down_config(D)
     r = VirtualRig("plane", c)
     z = r.render_depth() * c.depth_unit_mm
     t = r.truth.depth_mm()

@@ -595,6 +595,13 @@ class VirtualRig:
     def _advance(self) -> None:
         self._frame += 1
 
+    def read_depth(self) -> np.ndarray:
+        """One raw depth frame (device units), then the next frame: a camera read without
+        the colour frame (for figures and benches that need only depth)."""
+        depth = self.render_depth()
+        self._advance()
+        return depth
+
 
 def _blur(img: np.ndarray, sigma: float) -> np.ndarray:
     """Gaussian blur truncated at about 2 sigma (symmetric, so it moves no centroid; and cheap)."""
@@ -695,6 +702,11 @@ class GroundTruth:
         emitter, not grazing, within range), before random dropouts."""
         g = self._rig._depth_geom or self._rig.build_depth_geometry()
         return g["valid"].copy()
+
+    def projector_lit_depth(self) -> np.ndarray:
+        """(h, w) bool: the depth pixels whose surface point the projector lights."""
+        g = self._rig._depth_geom or self._rig.build_depth_geometry()
+        return g["proj_gain"] > 0
 
     def projector_points(self, u, v) -> np.ndarray:
         """World points (N, 3) where projector pixels (u, v) land first; NaN on a miss."""

@@ -36,7 +36,7 @@ def test_noise_free_plane_depth_matches_analytic_ray_plane():
     assert err.max() < 0.1, f"max depth error {err.max():.4f} mm"
 
 
-def _dot_centroids(scale, surface="plane", points=((0.5, 0.5), (0.2, 0.3), (0.8, 0.25), (0.3, 0.8), (0.75, 0.7))):
+def dot_centroids(scale, surface="plane", points=((0.5, 0.5), (0.2, 0.3), (0.8, 0.25), (0.3, 0.8), (0.75, 0.7))):
     light = replace(Lighting(), ambient=0.0, exposure=8.0)
     rig = make_rig(surface, scale, noise_free=True, lighting=light)
     cfg = rig.config
@@ -70,18 +70,18 @@ def _dot_centroids(scale, surface="plane", points=((0.5, 0.5), (0.2, 0.3), (0.8,
 
 
 def test_single_pixel_dot_lands_at_the_analytic_pixel():
-    found, predicted = _dot_centroids(0.5)
+    found, predicted = dot_centroids(0.5)
     err = np.linalg.norm(found - predicted, axis=1)
     assert err.max() < 0.05, f"dot centroid errors {np.round(err, 4)} px"
 
 
-def _straight_down_config(distance_mm, scale=1.0, **kw):
+def straight_down_config(distance_mm, scale=1.0, **kw):
     return rig_config(scale, T_world_color=make_T(DOWN, [0.0, 0.0, distance_mm]), T_color_depth=np.eye(4), **kw)
 
 
 @pytest.mark.parametrize("distance_mm", [500.0, 1000.0])
 def test_depth_noise_sigma_matches_the_model(distance_mm):
-    cfg = _straight_down_config(distance_mm)
+    cfg = straight_down_config(distance_mm)
     rig = VirtualRig("plane", cfg)
     z = rig.render_depth().astype(np.float64) * cfg.depth_unit_mm
     truth = rig.truth.depth_mm()
@@ -97,7 +97,7 @@ def test_occlusion_shadow_behind_a_box_edge_has_the_predicted_width():
     D, H, x_edge = 500.0, 80.0, -20.0     # box of height H over x > x_edge, camera over the box at x = 0
     box = from_callable(lambda x, y: np.where(x > x_edge, H, 0.0) + 0.0 * y, name="step",
                         z_range=(0.0, H), step_mm=0.5)
-    cfg = _straight_down_config(D, depth_noise=replace(DepthNoise(), enabled=False))
+    cfg = straight_down_config(D, depth_noise=replace(DepthNoise(), enabled=False))
     rig = VirtualRig(box, cfg)
     valid = rig.truth.depth_valid()
     hit = rig.truth.depth_mm() > 0
@@ -125,7 +125,7 @@ def test_depth_shows_nothing_at_grazing_angles():
     # the 78 degree limit, it gives no depth
     ramp = from_callable(lambda x, y: np.clip(np.tan(np.radians(80)) * (30 - x), 0, 60) + 0 * y, name="ramp",
                          z_range=(0, 60), max_slope=np.tan(np.radians(80)))
-    cfg = _straight_down_config(500.0, scale=0.5, depth_noise=replace(DepthNoise(), enabled=False))
+    cfg = straight_down_config(500.0, scale=0.5, depth_noise=replace(DepthNoise(), enabled=False))
     rig = VirtualRig(ramp, cfg)
     P_depth_z = rig.truth.depth_mm()
     valid = rig.truth.depth_valid()
