@@ -64,6 +64,13 @@ def grid_pattern(size: tuple[int, int], step_px: int = 60, thickness: int = 3) -
     return img
 
 
+def scaled_grid_pattern(size: tuple[int, int]) -> np.ndarray:
+    """:func:`grid_pattern` with a 60 px step and 3 px lines at 1920 px wide, scaled with
+    the projector's width (the headless commands' default projector image)."""
+    w = size[0]
+    return grid_pattern(size, step_px=max(8, round(60 * w / 1920)), thickness=max(1, round(3 * w / 1920)))
+
+
 def fit_1to1(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """``image`` placed pixel for pixel at the top-left of a black (h, w) frame
     (cropped where larger): the projector window never resamples."""

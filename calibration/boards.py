@@ -9,6 +9,9 @@ from dataclasses import dataclass
 _CHESS = re.compile(r"^chess:(\d+)x(\d+):([0-9.]+)$")
 _CHARUCO = re.compile(r"^charuco:(\d+)x(\d+):([0-9.]+):([0-9.]+):(DICT_\w+)$")
 
+#: the board the GUI offers and the virtual rig holds unless told otherwise (9 x 6 inner corners, 18 mm)
+DEFAULT_BOARD = "chess:9x6:18"
+
 
 @dataclass(frozen=True)
 class BoardSpec:

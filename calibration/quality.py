@@ -45,8 +45,6 @@ def camera_advice(cc) -> list[str]:
 #: automatic capture: the board counts as still when its corners move less than this
 #: (px) over AUTO_STILL_FRAMES detections in a row, and as new when its pose descriptor
 #: differs from every captured view's by more than AUTO_NEW_DISTANCE
-
-
 AUTO_STILL_PX = 1.0
 AUTO_STILL_FRAMES = 3
 AUTO_NEW_DISTANCE = 0.08

@@ -64,12 +64,12 @@ def _private_defs(tree) -> set[str]:
     return {n for n in names if n.startswith("_") and not n.startswith("__")}
 
 
-def _private_uses(path: Path, ours: dict[str, set[str]]) -> list[str]:
-    """Private names of another of our modules used here: ``from other import _name``, and
-    ``obj._name`` (``obj`` not ``self`` or ``cls``) where ``_name`` is defined by another of our
-    modules and not by this one (a private attribute of a third-party object is not ours to police)."""
-    me = _module_name(path)
-    tree = ast.parse(path.read_text())
+def _private_uses(source: str, me: str, ours: dict[str, set[str]]) -> list[str]:
+    """Private names of another of our modules used in module ``me`` (its ``source``):
+    ``from other import _name``, and ``obj._name`` (``obj`` not ``self`` or ``cls``) where
+    ``_name`` is defined by another of our modules and not by this one (a private attribute
+    of a third-party object is not ours to police)."""
+    tree = ast.parse(source)
     mine = _private_defs(tree)
     elsewhere = set().union(*(names for mod, names in ours.items() if mod != me)) - mine
     found = []
@@ -91,19 +91,16 @@ def _our_private_defs() -> dict[str, set[str]]:
 def test_no_module_uses_another_modules_private_names():
     """In the packages and in the developer tools (which use the packages as any client would)."""
     ours = _our_private_defs()
-    bad = {str(f.relative_to(REPO)): u for f in _sources((*PACKAGES, "tools")) if (u := _private_uses(f, ours))}
+    bad = {str(f.relative_to(REPO)): u for f in _sources((*PACKAGES, "tools"))
+           if (u := _private_uses(f.read_text(), _module_name(f), ours))}
     assert not bad, f"private names used across modules: {bad}"
 
 
 def test_the_private_name_check_finds_a_use():
     """The check above can fail: both forms are found in a module made to have them."""
-    f = REPO / "app" / "_probe_private_use.py"
-    try:
-        f.write_text("import app.sim.rig as r\nfrom app.live.pipeline import _x\n\n\ndef g(s):\n    return s._lock\n")
-        ours = {"app.other": {"_lock"}}
-        assert _private_uses(f, ours) == ["from app.live.pipeline import _x", "line 6: s._lock"]
-    finally:
-        f.unlink()
+    source = "import app.sim.rig as r\nfrom app.live.pipeline import _x\n\n\ndef g(s):\n    return s._lock\n"
+    ours = {"app.other": {"_lock"}}
+    assert _private_uses(source, "app.probe", ours) == ["from app.live.pipeline import _x", "line 6: s._lock"]
 
 
 def test_pyrealsense2_loads_with_libusb_from_the_wheel():

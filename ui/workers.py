@@ -24,7 +24,6 @@ from PySide6.QtCore import QObject, QRunnable, QThread, QThreadPool, QTimer, Sig
 from app.system.progress import Progress
 
 
-
 class WorkerSignals(QObject):
     started = Signal()
     yielded = Signal(object)

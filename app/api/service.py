@@ -77,8 +77,6 @@ def gated_output(projector: ProjectorOutput) -> LiveOutput:
     return LiveOutput(projector.size, sink=projector.show, keep=False)
 
 
-
-
 class SurfaceShiftWatch:
     """Says when the calibration may have been bumped: the surface, as the calibration
     maps it into the plane frame, has moved along the normal by more than ``mm``

@@ -18,15 +18,13 @@ from app.calibrate.records import source_fields
 from app.system.progress import Progress
 from app.sim import RigConfig, VirtualRig, make_rig
 from app.sim.geometry import make_T, rot_xyz_deg
-from calibration.boards import BoardSpec
+from calibration.boards import DEFAULT_BOARD, BoardSpec
 from calibration.calfile import Calibration
 from calibration.camera import calibrate_camera
 from calibration.correspondences import pose_correspondences
 from calibration.detect import Detection, detect_board
 from calibration.graycode import GrayCodeLayout, decode, patterns
 from calibration.procam import calibrate_procam
-
-DEFAULT_BOARD = "chess:9x6:18"
 
 
 def board_poses(rig: VirtualRig, spec: BoardSpec, n: int, seed: int = 0, max_tries: int = 4000,
@@ -126,8 +124,8 @@ def simulate_calibration(surface="plane", poses: int = 12, seed: int = 0, scale:
         name = f"pose {k:02d}"
         rig.place_board(spec, T)
         frames = run(capture_sequence(rig.camera, rig.projector, seq, settle_frames=settle, label=f"{name} pattern"),
-                     lambda p, k=k: on_progress and on_progress(Progress.count(k * len(seq) + p.done, len(Ts) * len(seq),
-                                                                          p.message)))
+                     lambda p, k=k: on_progress and on_progress(
+                         Progress.count(k * len(seq) + p.done, len(Ts) * len(seq), p.message)))
         det = detect_board(frames[-2], spec, name=name)   # the white frame
         if det is None:
             continue

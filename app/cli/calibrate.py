@@ -50,7 +50,6 @@ def register(sub, sim_sub) -> None:
     s.add_argument("--json", action="store_true")
 
 
-
 def _images_in(folder: Path) -> list[Path]:
     from calibration.camera import IMAGE_SUFFIXES
 

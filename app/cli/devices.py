@@ -38,7 +38,6 @@ def dispatch(args) -> int | None:
     return None
 
 
-
 def _size(text: str, what: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))
@@ -103,7 +102,7 @@ def cmd_record(args) -> int:
 def _record_sim(args) -> int:
     from app.devices.realsense.record import export_rig_recording
     from app.sim import load_surface, make_rig
-    from app.viz import grid_pattern
+    from app.viz import scaled_grid_pattern
 
     try:
         surface = load_surface(args.surface, args.spacing)
@@ -113,7 +112,7 @@ def _record_sim(args) -> int:
         return fail("--scale must be positive")
     rig = make_rig(surface, args.scale, args.seed)
     w, h = rig.projector.size
-    rig.projector.show(grid_pattern((w, h), step_px=max(8, round(60 * w / 1920)), thickness=max(1, round(3 * w / 1920))))
+    rig.projector.show(scaled_grid_pattern((w, h)))
     n = max(1, round(args.seconds * rig.config.fps))
     print(f"recording {n} frames of the virtual rig ({surface.name}) to {args.out} ...", file=sys.stderr)
     export_rig_recording(rig, args.out, n, overwrite=args.overwrite, paced=True)

@@ -56,14 +56,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-
 def cmd_sim_render(args) -> int:
     import cv2
 
     from app.io import atomic_write_json, atomic_write_png, check_writable
     from app.sim import load_surface, make_rig
     from app.sim.geometry import make_T, rot_xyz_deg
-    from app.viz import depth_false_colour, grid_pattern
+    from app.viz import depth_false_colour, scaled_grid_pattern
 
     try:
         surface = load_surface(args.surface, args.spacing)
@@ -84,7 +83,7 @@ def cmd_sim_render(args) -> int:
         if img.shape[:2] != (h, w):
             img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
     else:
-        img = grid_pattern((w, h), step_px=max(8, round(60 * w / 1920)), thickness=max(1, round(3 * w / 1920)))
+        img = scaled_grid_pattern((w, h))
     if args.board:
         try:
             # a board 80 mm in front of the base plane, tilted by 25 degrees, seen by the camera
@@ -117,7 +116,6 @@ def cmd_sim_bench(args) -> int:
 
     print_result(run_bench(args.surface, frames=args.frames, scale=args.scale), args.json, width=32)
     return 0
-
 
 
 def main(argv: list[str] | None = None) -> int:

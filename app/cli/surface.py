@@ -54,7 +54,6 @@ def register(sub) -> None:
     d.add_argument("--overwrite", action="store_true", help="replace files already in DIR")
 
 
-
 def dispatch(args) -> int:
     if args.command == "evaluate":
         return cmd_evaluate(args)

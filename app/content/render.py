@@ -203,7 +203,8 @@ def _coverage(box, polys, thickness_px: float | None = None, closed: bool = True
         q = np.asarray(p, np.float64) - [x0, y0]
         pieces = [q]
         if (q < lo).any() or (q > hi).any():
-            pieces = _clip_segments(q, lo, hi) if thickness_px is not None and not closed else [_clip_polygon(q, lo, hi)]
+            open_line = thickness_px is not None and not closed
+            pieces = _clip_segments(q, lo, hi) if open_line else [_clip_polygon(q, lo, hi)]
         pieces = [np.round((((c + 0.5) * ss) - 0.5) * 16).astype(np.int32) for c in pieces if len(c) >= 2]
         if not pieces:
             continue

@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib
 from dataclasses import dataclass
 
+from app.rigs.open import open_rig
 from app.session import DeviceChoice
 
 
@@ -56,14 +57,10 @@ def open_device(choice: DeviceChoice, sim_scale: float = 1.0, seed: int = 0) -> 
         except ValueError as exc:  # an unknown surface or unreadable height map
             raise RuntimeError(str(exc)) from None
         return OpenDevice(choice, src, src.twin, "the virtual rig", projector_sink=src.show_projector)
-    try:
-        opener = importlib.import_module("app.rigs.open")
-    except ImportError as exc:
-        raise RuntimeError(f"the RealSense backend is not available ({exc})") from None
     if choice.kind == "bag" and not choice.path:
         raise RuntimeError("choose a recording file first")
     try:
-        opened = opener.open_rig(choice.spec(), fallback=False, loop=True)
+        opened = open_rig(choice.spec(), fallback=False, loop=True)
     except Exception as exc:  # RealSense errors, unreadable recordings: the operator sees why
         raise RuntimeError(str(exc)) from None
     return OpenDevice(choice, opened.source, None, opened.message)

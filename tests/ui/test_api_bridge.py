@@ -12,7 +12,6 @@ from app.api.client import ApiError, OmnisurfaceClient
 from app.content import GridContent
 
 
-
 @pytest.fixture
 def win(make_live_window):
     return make_live_window("plane")

@@ -22,7 +22,6 @@ from ui.pages.devices import DEPTH_RANGE_MM
 from app.content.dots import DOTS_SPACING_MM, DotsGrid
 
 
-
 @pytest.fixture(params=["plane"])
 def win(request, make_live_window):
     return make_live_window(request.param)

@@ -11,14 +11,14 @@ from PySide6.QtWidgets import QCheckBox, QLabel, QLineEdit, QPushButton
 
 from app.calibrate.jobs import capture_view_job, place_virtual_board_job, settle_frames
 from app.session import Event, Session, StepStatus
-from calibration.boards import BoardSpec
+from calibration.boards import DEFAULT_BOARD, BoardSpec
 from calibration.quality import (AUTO_STILL_FRAMES, AUTO_STILL_PX, CAMERA_GATE_COVERAGE,
                                  CAMERA_GATE_RMS_PX, VIRTUAL_CAMERA_POSES,
                                  camera_advice, camera_gate_passed, coverage_fraction, is_new_pose,
                                  pose_descriptor)
 from ui.controller import DeviceController
 from ui.workers import Worker
-from ui.pages.common import DEFAULT_BOARD, StepPage, adopt_new_toplevels, image_view, page_layout, retire
+from ui.pages.common import StepPage, adopt_new_toplevels, image_view, page_layout, retire
 
 
 # --- step 2 ------------------------------------------------------------------------------------

@@ -18,8 +18,6 @@ from app.viz import fit_1to1
 from ui.controller import DeviceController
 from ui.workers import Worker
 
-DEFAULT_BOARD = "chess:9x6:18"
-
 
 def adopt_new_toplevels(owner: QWidget, before: dict[int, QWidget]) -> None:
     """pyqtgraph's context menus are parentless top-level widgets held by its Python
@@ -80,6 +78,7 @@ def page_layout(page, buttons, body, legend=None) -> None:
     if legend is not None:
         v.addWidget(legend)
     v.addWidget(page.result_label)
+
 
 class StepPage(QWidget):
     status_message = Signal(str)

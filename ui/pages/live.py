@@ -46,11 +46,12 @@ from PySide6.QtWidgets import (QCheckBox, QComboBox, QDoubleSpinBox, QFileDialog
 from app.content.dots import DotsGrid, dots_lattice
 from app.live.output import LiveOutput
 from app.live.seams import Pipeline, RefinerSpec
+from app.live.views import CAMERA_VIEW_MAX_W, DEPTH_VIEW_MAX_W, PROJECTOR_VIEW_MAX_W
 from app.session import Event, Session, StepStatus
 from app.viz import fit_1to1
 from ui.controller import DeviceController
+from ui.pages.common import adopt_new_toplevels, retire, toplevel_ids
 from ui.pages.devices import DEPTH_RANGE_MM
-from app.live.views import CAMERA_VIEW_MAX_W, DEPTH_VIEW_MAX_W, PROJECTOR_VIEW_MAX_W
 from ui.workers import favour_gui_thread
 
 #: the content picker's choices (in the combo's order)
@@ -61,6 +62,8 @@ COLOURS = {"white": (255, 255, 255), "red": (0, 0, 255), "green": (0, 255, 0), "
            "yellow": (0, 255, 255), "cyan": (255, 255, 0)}
 #: the views are updated at most this often (the projector window gets every frame)
 VIEWS_MAX_FPS = 30.0
+
+
 class LivePage(QWidget):
     status_message = Signal(str)
     verify_finished = Signal()
@@ -70,7 +73,6 @@ class LivePage(QWidget):
 
     def __init__(self, session: Session, controller: DeviceController, parent=None) -> None:
         from app.content import GridContent, symbol_names
-        from ui.pages.common import adopt_new_toplevels, toplevel_ids
 
         before = toplevel_ids()
         super().__init__(parent)
@@ -646,8 +648,6 @@ class LivePage(QWidget):
         self.verify_label.setText(f"Verify failed: {exc}")
 
     def _verify_done(self) -> None:
-        from ui.pages.common import retire
-
         retire(self._verify_worker)
         self._verify_worker = None
         if self._verify_route == "camera":
