@@ -255,12 +255,15 @@ class MainWindow(QMainWindow):
                 return False
         try:
             save_calibration(cal, path)
+        except CalibrationFileError as exc:         # changed on disk since it was loaded: not replaced
+            self.show_error("Cannot save calibration", str(exc))
+            return False
         except OSError as exc:
             self.show_error("Cannot save calibration", f"{path}: {exc.strerror or exc}")
             return False
         self.session.mark_saved(str(path))
         self.settings.setValue("calibration_path", str(path))
-        self.statusBar().showMessage(f"calibration saved to {path} (the previous file kept as .bak)", 10000)
+        self.statusBar().showMessage(f"calibration saved to {path} (the previous file kept as a dated .bak)", 10000)
         return True
 
     # --- start-up: straight to Live --------------------------------------------------------

@@ -60,9 +60,18 @@ def fit_rigid(P_robot: np.ndarray, P_plane: np.ndarray) -> tuple[np.ndarray, np.
     return T, res
 
 
+#: the largest translation of a robot frame (mm), as the calibration file allows
+MAX_TRANSLATION_MM = 1e5
+
+
 def check_rigid(T) -> np.ndarray:
-    """``T`` as a 4x4 float array if it is rigid (orthonormal rotation, det +1, last row 0 0 0 1)."""
-    T = np.asarray(T, np.float64)
+    """``T`` as a 4x4 float array if it is rigid (orthonormal rotation within 1e-4, det
+    +1, last row 0 0 0 1, translation below 100 m). The rotation returned is the nearest
+    exact one (SVD), so the record stored passes the calibration loader's tighter check."""
+    try:
+        T = np.array(T, np.float64)
+    except (TypeError, ValueError, OverflowError):
+        raise ValueError("T_plane_robot must be a finite 4x4 matrix") from None
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise ValueError("T_plane_robot must be a finite 4x4 matrix")
     R = T[:3, :3]
@@ -70,6 +79,11 @@ def check_rigid(T) -> np.ndarray:
         raise ValueError("T_plane_robot's rotation part is not orthonormal with determinant +1")
     if not np.allclose(T[3], [0, 0, 0, 1]):
         raise ValueError("T_plane_robot's last row must be (0, 0, 0, 1)")
+    if not np.linalg.norm(T[:3, 3]) < MAX_TRANSLATION_MM:
+        raise ValueError(f"T_plane_robot's translation is not plausible (below {MAX_TRANSLATION_MM:g} mm)")
+    U, _, Vt = np.linalg.svd(R)
+    T[:3, :3] = U @ Vt
+    T[3] = (0.0, 0.0, 0.0, 1.0)
     return T
 
 
@@ -85,6 +99,7 @@ def robot_frame_record(T: np.ndarray, residuals: np.ndarray | None = None, touch
 def from_record(rec) -> np.ndarray | None:
     if not rec:
         return None
-    if not isinstance(rec, dict) or rec.get("version", 1) > ROBOT_FRAME_VERSION:
+    version = rec.get("version", 1) if isinstance(rec, dict) else None
+    if type(version) is not int or not 1 <= version <= ROBOT_FRAME_VERSION:
         raise ValueError("robot_frame: unknown or newer version")
     return check_rigid(rec.get("T_plane_robot"))

@@ -231,15 +231,17 @@ class ProjectionTarget:
         return np.array([x, y, 0.0])
 
     def save_robot_frame(self, record: dict):
-        """Store the robot frame in the calibration (and its file, atomically, if any)."""
+        """Store the robot frame in the calibration (and its file, atomically, if any):
+        the file is read again and only its ``robot_frame`` replaced, so an edit made on
+        disk since it was loaded, and every field this app does not know, is kept."""
         cal = self.calibration
         if cal is None:
             return None
         cal.robot_frame = record
         if self.calib_path is None:
             return None
-        from calibration.calfile import save_calibration
-        return str(save_calibration(cal, self.calib_path))
+        from calibration.calfile import save_calibration      # a refusal is an OSError: answered 409
+        return str(save_calibration(cal, self.calib_path, only=("robot_frame",)))
 
 
 def _surface_samples(pipeline) -> np.ndarray | None:

@@ -75,7 +75,9 @@ def calibration_mismatch(calibration, source) -> str | None:
     """Why ``calibration`` cannot be used with ``source`` (a frame source: a camera or a
     recording), or None when it fits: it was made with another device (both serials
     known and different) or for another depth or colour resolution than the source
-    delivers. The message names both devices and both resolutions. A depth-only source
+    delivers. The message names both devices and both resolutions (each stream whose
+    size differs once more on its own: the depth model's size against the depth stream's,
+    the colour model's against the colour stream's). A depth-only source
     (``color_model`` None) is checked on its depth alone."""
     dev = dict(getattr(calibration, "device", None) or {})
     ident = getattr(source, "identity", None)
@@ -91,6 +93,9 @@ def calibration_mismatch(calibration, source) -> str | None:
     here = describe_device(_as_record(ident)) if ident is not None else "an unknown device"
     reasons = [r for r, on in (("another device", other_device), ("another resolution", other_depth or other_color))
                if on]
+    sizes = "".join(f"; the calibration's {name} model is {_size(c)} px, {what}'s {name} stream {_size(s)} px"
+                    for name, c, s, on in (("depth", cal_depth, src_depth, other_depth),
+                                           ("colour", cal_color, src_color, other_color)) if on)
     return (f"the calibration does not fit {what} ({' and '.join(reasons)}): it was made with "
             f"{describe_device(dev)} ({_streams(cal_depth, cal_color)}), {what} is {here} "
-            f"({_streams(src_depth, src_color)}); recalibrate with this device, or use its own calibration")
+            f"({_streams(src_depth, src_color)}){sizes}; recalibrate with this device, or use its own calibration")

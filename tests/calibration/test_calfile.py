@@ -7,6 +7,7 @@ import pytest
 
 from app.sim import make_rig
 from calibration.calfile import (VERSION, Calibration, CalibrationFileError, load_calibration, save_calibration)
+from calibration.fileio import backups
 from calibration.models import CameraModel
 
 
@@ -36,9 +37,10 @@ def test_saving_again_keeps_the_previous_file_as_backup(tmp_path, cal):
     first = path.read_text()
     cal.reports = {"second": True}
     save_calibration(cal, path)
-    assert (tmp_path / "cal.json.bak").read_text() == first
+    (bak,) = backups(path)                                   # NAME.YYYYMMDD-HHMMSS.bak
+    assert bak.read_text() == first
     assert load_calibration(path).reports == {"second": True}
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["cal.json", "cal.json.bak"]  # no temporary left
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cal.json", bak.name]  # no temporary left
 
 
 def _write(tmp_path, d):
