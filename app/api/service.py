@@ -204,6 +204,9 @@ class ProjectionTarget:
             s = p.stats()
             if not s.get("connected", True):
                 out.append(f"camera lost: {s.get('last_error') or 'disconnected'}")
+            # the pipeline's own faults (app.live.watchdog); a lost camera is said above
+            out.extend(f"live projection: {f['message']}" for f in s.get("active_faults", ())
+                       if f.get("kind") != "disconnected")
             if p is not self._bump_pipeline:        # a new live run: a new reference
                 self._bump_pipeline = p
                 self.bump_watch = SurfaceShiftWatch()

@@ -12,6 +12,8 @@ a factory and
 * keeps its state across all of this: the identity, the device models, the last
   good frame set and the counters and events, so the live pipeline can hold the
   last surface and the session and calibration stay untouched;
+* passes on what else the wrapped source offers (its controls: ``set_auto_exposure``
+  and the like) to the source there now;
 * passes on what the wrapped source tells of itself (a damaged recording's
   ``take_notices``): each notice becomes a ``damaged`` event and is handed on by
   :meth:`ResilientSource.take_notices`, so the live pipeline reports it.
@@ -137,6 +139,15 @@ class ResilientSource:
         self.depth_model = self._src.depth_model
         self.T_color_depth = self._src.T_color_depth
         self.depth_unit_mm = self._src.depth_unit_mm
+
+    def __getattr__(self, name: str):
+        """What else the wrapped source offers (a camera's exposure or emitter controls),
+        from the source there now: ``AttributeError`` while it is disconnected."""
+        src = self.__dict__.get("_src")
+        if name.startswith("_") or src is None:
+            raise AttributeError(f"{type(self).__name__} has no attribute {name!r}"
+                                 + (" (the camera is disconnected)" if src is None and not name.startswith("_") else ""))
+        return getattr(src, name)
 
     @property
     def source(self) -> FrameSource | None:

@@ -36,7 +36,26 @@ pipelined it includes the wait for the show thread). What the source tells of it
 last good surface and either freezes the output (keeps the last image) or blanks it
 (``on_disconnect``); content changes are still rendered on the held surface.
 ``freeze_surface`` stops updating the surface (the warp stays as it is) while content
-keeps updating. Only the part of the depth frame that the projector's rays can cross
+keeps updating.
+
+Faults (:mod:`app.live.watchdog`): no exception ends a thread of the pipeline. Whatever a
+loop cannot handle (the camera's read raises, a malformed frame set, refinement, the
+warp, the content or the projector raises) is caught, reported (``stats()["fault"]``,
+``["active_faults"]``, ``["faults"]``, ``last_error`` with the exception's type) and
+the loop goes on with the next frame (backing off a little while every frame fails), so
+the pipeline recovers as soon as the input is good again (a ``recovered`` entry). A frame
+whose depth is not a 2-D uint16 array of the calibrated depth size is refused before
+refinement. A frame that failed is never shown: the projector keeps the last good
+image (``on_disconnect="freeze"``: a whole image, the next one is drawn into another
+buffer) or goes black (``"blank"``) while the fault lasts. A disconnect is not the end:
+the reader asks the source again (a :class:`~app.devices.resilient.ResilientSource`
+reopens the camera by itself), holds the surface meanwhile and marks ``connected``
+again when frames flow (only the end of a recording ends the reader). While running, a
+watchdog thread reports a stall (no frame from the camera for ``stall_s``) and a stuck
+show path (frames come in but none is shown for ``show_stall_s``); both clear when
+frames come or are shown again. The first frame gets :data:`START_GRACE_S` for both.
+A projection area whose content grid would be absurd is refused at construction
+(:func:`check_area_size`). Only the part of the depth frame that the projector's rays can cross
 (between 250 mm and 2 m) is refined (``crop_depth``; ``surface_mm`` is that crop,
 ``depth_roi`` its place in the frame). ``last_frameset`` is the frame set it processed
 last (a viewer shows its colour frame without a second reader on the camera);
@@ -55,9 +74,48 @@ import numpy as np
 
 from app.devices.base import DeviceDisconnected
 from app.live.seams import Refiner, RefinerSpec
+from app.live.watchdog import FaultLog, Watchdog, describe, frame_problem
 from app.warp import ContentGrid, Orthographic, make_warper, pick_step
 
 STAGES = ("refine_ms", "intersect_ms", "upsample_ms", "render_ms", "remap_ms", "show_ms", "total_ms")
+#: the faults of one frame's processing: while one is active the frame is not shown
+PROCESSING = ("frame", "surface", "render", "warp", "show")
+#: how long the first frame may take (the warp's first build) before a stall or stuck fault
+START_GRACE_S = 5.0
+#: the largest projection area side (mm) and content grid (pixels) a pipeline takes
+MAX_AREA_MM = 20000.0
+MAX_GRID_PX = 64_000_000
+
+
+def check_area_size(size_mm, px_per_mm: float) -> None:
+    """``ValueError`` naming the field when the projection area (``projection_area.size_mm``)
+    or its content grid at ``px_per_mm`` is absurd: each side must be finite, positive and
+    at most :data:`MAX_AREA_MM`, the grid at most :data:`MAX_GRID_PX` pixels."""
+    try:
+        w, h = (float(v) for v in size_mm)
+    except (TypeError, ValueError):
+        raise ValueError(f"projection_area.size_mm must be two lengths in mm, got {size_mm!r}") from None
+    if not all(np.isfinite(v) and 0 < v <= MAX_AREA_MM for v in (w, h)):
+        raise ValueError(f"projection_area.size_mm [{w:g}, {h:g}] must be two lengths between 0 and "
+                         f"{MAX_AREA_MM:g} mm")
+    ppm = float(px_per_mm)
+    if not (np.isfinite(ppm) and ppm > 0):
+        raise ValueError(f"px_per_mm must be a positive number, got {px_per_mm!r}")
+    gw, gh = round(w * ppm), round(h * ppm)
+    if gw * gh > MAX_GRID_PX:
+        raise ValueError(f"projection_area.size_mm [{w:g}, {h:g}] at {ppm:g} px/mm makes a content grid of "
+                         f"{gw}x{gh} px (more than {MAX_GRID_PX / 1e6:g} Mpx); lower px_per_mm")
+
+
+def _backoff_s(fails: int) -> float:
+    """The wait after ``fails`` failures in a row (20 ms doubling up to 250 ms): a loop
+    whose every frame fails does not spin."""
+    return min(0.01 * 2 ** min(fails, 6), 0.25)
+
+
+def _ended(exc: Exception, source) -> bool:
+    """The source will not come back: the end of a recording."""
+    return type(exc).__name__ == "RecordingEnded" or getattr(source, "status", None) == "ended"
 
 
 class LivePipeline:
@@ -71,13 +129,19 @@ class LivePipeline:
         content: anything with ``render(grid) -> (h, w, 3) uint8`` (:mod:`app.content`).
         refiner: a :class:`~app.live.seams.Refiner` (default: a new ``DepthRefiner("default")``).
         method: ``geometric`` or ``paper``; view: viewing model (geometric only).
-        on_disconnect: ``"freeze"`` (keep the last image) or ``"blank"`` (show black).
+        on_disconnect: ``"freeze"`` (keep the last image) or ``"blank"`` (show black), on a
+            disconnect and while a fault keeps frames from being shown.
+        stall_s: no frame from the camera for this long while running is a fault (None: off).
+        show_stall_s: frames read but none shown for this long is a fault (None: off).
+        on_fault: called with each new fault history entry (a dict; the child process's
+            pipeline tells its parent through it).
     """
 
     def __init__(self, source, projector, cal, content, area=None, refiner=None, method: str = "geometric",
                  view=None, px_per_mm: float = 5.0, step: int | None = None, on_disconnect: str = "freeze",
                  freeze_surface: bool = False, window: int = 120, crop_depth: bool = True,
-                 pipelined: bool = True) -> None:
+                 pipelined: bool = True, stall_s: float | None = 0.75, show_stall_s: float | None = 1.0,
+                 on_fault=None) -> None:
         from app.surface.area import ProjectionArea
 
         if on_disconnect not in ("freeze", "blank"):
@@ -91,6 +155,7 @@ class LivePipeline:
         self.projector = projector
         self.cal = cal
         self.area = area or ProjectionArea.from_calibration(cal)
+        check_area_size(self.area.size_mm, px_per_mm)
         self.grid = ContentGrid.for_area(self.area.size_mm, px_per_mm)
         self.refiner = refiner
         self.warper = make_warper(cal, self.area, self.grid, method=method, view=view,
@@ -140,6 +205,14 @@ class LivePipeline:
         self._surface_busy = False
         self._cv = threading.Condition()          # frame sets: reader -> worker / surface thread
         self._stage_cv = threading.Condition()    # pipelined: surface thread -> show thread
+        self._faults = FaultLog(on_change=on_fault)
+        self._stall_s = None if stall_s is None else float(stall_s)
+        self._show_stall_s = None if show_stall_s is None else float(show_stall_s)
+        self._watchdog: Watchdog | None = None
+        self._started_at: float | None = None     # monotonic; None when not running threaded
+        self._last_read_t: float | None = None    # monotonic: the last good read
+        self._last_shown_t: float | None = None   # monotonic: the last frame shown
+        self._spare = None                        # the buffer the next image is drawn into
 
     # --- content ---------------------------------------------------------------------------
     @property
@@ -152,7 +225,10 @@ class LivePipeline:
             self._content = content
             self._content_dirty = True
         if not self.connected and self.warper.map1 is not None:
-            self._render_and_show(time.perf_counter(), {})
+            try:
+                self._render_and_show(time.perf_counter(), {})
+            except Exception:  # reported as a fault; the projector keeps its image
+                pass
 
     def _content_image(self, t: dict) -> np.ndarray:
         if self._content_dirty or self._content_img is None:
@@ -160,7 +236,12 @@ class LivePipeline:
             with self._lock:
                 c = self._content
                 self._content_dirty = False
-            img = c.render(self.grid)
+            try:
+                img = c.render(self.grid)
+            except BaseException:
+                with self._lock:
+                    self._content_dirty = True      # rendered again with the next frame
+                raise
             self._content_img = np.ascontiguousarray(img)
             t["render_ms"] = 1000.0 * (time.perf_counter() - t0)
         else:
@@ -188,8 +269,15 @@ class LivePipeline:
         if not self.connected and self.surface_mm is not None:
             self._apply_view()
             x0, y0 = self.depth_roi[:2]
-            self.warper.update(self.surface_mm, offset=(x0, y0))
-            self._render_and_show(time.perf_counter(), {})
+            try:
+                self.warper.update(self.surface_mm, offset=(x0, y0))
+            except Exception as exc:
+                self._fault("surface", f"the warp failed: {describe(exc)}")
+                return
+            try:
+                self._render_and_show(time.perf_counter(), {})
+            except Exception:  # reported as a fault; the projector keeps its image
+                pass
 
     def _apply_view(self) -> bool:
         with self._lock:
@@ -206,8 +294,28 @@ class LivePipeline:
 
     def _surface_stage(self, frames, t_arrival: float | None = None):
         """Refine the depth and compute the warp's coarse map: the first half of
-        :meth:`process` (the surface thread's work when pipelined)."""
+        :meth:`process` (the surface thread's work when pipelined). A malformed frame set
+        (:func:`~app.live.watchdog.frame_problem`) is refused (``ValueError``) and, like a
+        failure of the refinement or the warp, reported as a fault."""
         t_arrival = time.perf_counter() if t_arrival is None else t_arrival
+        problem = frame_problem(frames, self.cal.depth.size)
+        if problem is not None:
+            self._fault("frame", f"frame refused: {problem}")
+            raise ValueError(problem)
+        self._faults.clear("frame")
+        try:
+            out = self._surface_work(frames, t_arrival)
+        except Exception as exc:
+            self._fault("surface", f"refinement or warp failed: {describe(exc)}")
+            try:
+                self.refiner.reset()            # its temporal state may be half updated
+            except Exception:  # nothing more to do: the next frame starts afresh or fails alike
+                pass
+            raise
+        self._faults.clear("surface")
+        return out
+
+    def _surface_work(self, frames, t_arrival: float):
         t: dict[str, float] = {}
         t0 = time.perf_counter()
         self.last_frameset = frames
@@ -240,13 +348,28 @@ class LivePipeline:
     def _render_and_show(self, t_arrival: float, t: dict, t0: float | None = None, warp=None,
                          threads: int | None = None) -> np.ndarray:
         t0 = time.perf_counter() if t0 is None else t0
-        content = self._content_image(t)
-        t1 = time.perf_counter()
-        self._out = self.warper.apply(content, dst=self._out, warp=warp, threads=threads)
-        t2 = time.perf_counter()
-        self.shown_coarse = (warp if warp is not None else self.warper.current_warp()).coarse
-        self.projector.show(self._out)
-        t3 = time.perf_counter()
+        stage, before = "render", self.shown_coarse
+        try:
+            content = self._content_image(t)
+            t1 = time.perf_counter()
+            stage = "warp"
+            # drawn into the spare buffer: the image shown last stays whole if this one fails
+            out = self.warper.apply(content, dst=self._spare, warp=warp, threads=threads)
+            t2 = time.perf_counter()
+            self.shown_coarse = (warp if warp is not None else self.warper.current_warp()).coarse
+            stage = "show"
+            self.projector.show(out)
+            t3 = time.perf_counter()
+        except Exception as exc:
+            self.shown_coarse = before
+            what = {"render": "the content failed to render", "warp": "the pre-warp failed",
+                    "show": "the projector failed to show the frame"}[stage]
+            self._fault(stage, f"{what}: {describe(exc)}")
+            raise
+        self._spare, self._out = self._out, out
+        self._last_shown_t = time.monotonic()
+        for k in ("render", "warp", "show", "stuck"):
+            self._faults.clear(k)
         # a new warp's fixed-point maps are made inside apply, strip by strip with the remap
         up = self.warper.timings.get("upsample_ms", 0.0)
         t["upsample_ms"] = up
@@ -266,11 +389,49 @@ class LivePipeline:
         first = self.connected
         self.connected = False
         self.last_error = str(exc) or type(exc).__name__
-        if first:
-            w, h = self.projector.size
-            if self.on_disconnect == "blank":
-                self.projector.show(np.zeros((h, w, 3), np.uint8))
+        self._faults.raise_fault("disconnected", f"camera lost: {self.last_error}")
+        if first and self.on_disconnect == "blank":
+            self._blank()
             # "freeze": the projector keeps showing the last image
+
+    def _blank(self) -> None:
+        w, h = self.projector.size
+        try:
+            self.projector.show(np.zeros((h, w, 3), np.uint8))
+        except Exception:  # the projector itself fails: its next frame reports it (a "show" fault)
+            pass
+
+    def _fault(self, kind: str, message: str) -> None:
+        """Report a fault of ``kind``; a processing fault blanks the output (``"blank"``)."""
+        self.last_error = message
+        if self._faults.raise_fault(kind, message) and kind in PROCESSING and self.on_disconnect == "blank":
+            self._blank()
+
+    def _frame_in(self) -> None:
+        """A frame set came from the camera: it is there (again), not stalled."""
+        self._last_read_t = time.monotonic()
+        self.connected = True
+        for k in ("read", "stall", "disconnected"):
+            self._faults.clear(k)
+
+    def _watch(self) -> None:
+        """The watchdog's check (every 50 ms while running, and in :meth:`stats`)."""
+        started = self._started_at
+        if started is None or not self.connected:
+            return
+        now = time.monotonic()
+        read, shown = self._last_read_t, self._last_shown_t
+        if self._stall_s is not None and not self._faults.is_active("stall", "read", "frame", "disconnected"):
+            since = now - (read if read is not None else started)
+            if since > (self._stall_s if read is not None else max(self._stall_s, START_GRACE_S)):
+                self._fault("stall", f"no frame from the camera for {since:.1f} s (limit {self._stall_s:g} s)")
+        if (self._show_stall_s is not None and read is not None
+                and not self._faults.is_active("stuck", *PROCESSING)):
+            ref = shown if shown is not None else started
+            limit = self._show_stall_s if shown is not None else max(self._show_stall_s, START_GRACE_S)
+            if read > ref and now - ref > limit:
+                self._fault("stuck", f"frames come from the camera but none was shown for {now - ref:.1f} s "
+                                     f"(limit {limit:g} s)")
 
     def step(self, timeout_s: float = 1.0) -> bool:
         """Read one frame set and process it. Returns False when the device is gone
@@ -283,9 +444,15 @@ class LivePipeline:
         except TimeoutError as exc:
             self.last_error = f"no frame within {timeout_s} s ({exc})"
             return False
-        self.connected = True           # a frame came: the device is there (again)
+        except Exception as exc:
+            self._fault("read", f"camera read failed: {describe(exc)}")
+            return False
+        self._frame_in()                # a frame came: the device is there (again)
         self._source_notices()
-        self.process(fs)
+        try:
+            self.process(fs)
+        except Exception:  # reported as a fault (stats()); the frame was not shown
+            return False
         return True
 
     def _source_notices(self) -> None:
@@ -307,6 +474,8 @@ class LivePipeline:
         self._handoff = None
         self._surface_done = False
         self._shower = None
+        self._started_at = time.monotonic()
+        self._last_read_t = self._last_shown_t = None
         self._reader = threading.Thread(target=self._read_loop, name="live-reader", daemon=True)
         if self.pipelined:
             self._thread = threading.Thread(target=self._surface_loop, name="live-surface", daemon=True)
@@ -317,9 +486,15 @@ class LivePipeline:
         self._thread.start()
         if self._shower is not None:
             self._shower.start()
+        if self._stall_s is not None or self._show_stall_s is not None:
+            self._watchdog = Watchdog(self._watch).start()
 
     def stop(self, timeout_s: float = 5.0) -> None:
         self._stop.set()
+        self._started_at = None
+        if self._watchdog is not None:
+            self._watchdog.stop()
+            self._watchdog = None
         for cv in (self._cv, self._stage_cv):
             with cv:
                 cv.notify_all()
@@ -329,6 +504,7 @@ class LivePipeline:
         self._reader = self._thread = self._shower = None
 
     def _read_loop(self) -> None:
+        fails = 0
         while not self._stop.is_set():
             try:
                 fs = self.source.read(0.5)
@@ -338,8 +514,17 @@ class LivePipeline:
                 self._disconnected(exc)
                 with self._cv:
                     self._cv.notify_all()
-                return
-            self.connected = True    # only this thread marks it (a frame read before the device
+                if _ended(exc, self.source):
+                    return                  # a recording that ended does not come back
+                self._stop.wait(0.1)        # asked again: a ResilientSource reopens the camera
+                continue
+            except Exception as exc:        # a driver error: reported, asked again
+                fails += 1
+                self._fault("read", f"camera read failed: {describe(exc)}")
+                self._stop.wait(_backoff_s(fails))
+                continue
+            fails = 0
+            self._frame_in()         # only this thread marks it (a frame read before the device
             # went away, processed after, must not mark it back)
             self._source_notices()
             with self._cv:
@@ -350,39 +535,47 @@ class LivePipeline:
 
     def _take_newest(self):
         """The newest frame set (and when it was read), once one is there; None when
-        stopping or the device is gone."""
+        stopping (or after a while without one)."""
         with self._cv:
-            while self._newest is None and not self._stop.is_set() and self.connected:
+            while self._newest is None and not self._stop.is_set():
                 self._cv.wait(0.5)
             item, self._newest = self._newest, None
         return item
 
     def _work_loop(self) -> None:
+        fails = 0
         while not self._stop.is_set():
             item = self._take_newest()
             if item is None:
-                if not self.connected:
-                    return
                 continue
-            self.process(*item)
+            try:
+                self.process(*item)
+                fails = 0
+            except Exception:  # reported as a fault; the next frame is tried
+                fails += 1
+                self._stop.wait(_backoff_s(fails))
 
     def _surface_loop(self) -> None:
         """Pipelined, first stage: the next frame's surface and coarse map, computed
         while the show thread works on the previous frame. A frame set is taken only
         once the show thread has taken the last result: the frame is the newest one at
         that moment, and at most one finished frame waits between the stages."""
+        fails = 0
         while not self._stop.is_set():
             with self._stage_cv:
                 while self._handoff is not None and not self._stop.is_set():
                     self._stage_cv.wait(0.5)
             item = self._take_newest()
             if item is None:
-                if not self.connected:
-                    break
                 continue
             self._surface_busy = True
             try:
                 done = self._surface_stage(*item)
+                fails = 0
+            except Exception:  # reported as a fault; nothing goes to the show thread
+                fails += 1
+                self._stop.wait(_backoff_s(fails))
+                continue
             finally:
                 self._surface_busy = False
             self.warper.help()                  # the show thread's strips of the previous frame
@@ -396,6 +589,7 @@ class LivePipeline:
     def _show_loop(self) -> None:
         """Pipelined, second stage: render and show each frame the surface thread
         finished, in order (it never holds more than one)."""
+        fails = 0
         while True:
             with self._stage_cv:
                 while self._handoff is None and not self._stop.is_set() and not self._surface_done:
@@ -411,11 +605,18 @@ class LivePipeline:
             # the strips: alone while the surface thread refines the next frame (it joins in
             # once that is done), with a helper thread while it waits for the camera
             busy = self._surface_busy or self._newest is not None
-            self._show_stage(done, threads=1 if busy else None)
+            try:
+                self._show_stage(done, threads=1 if busy else None)
+                fails = 0
+            except Exception:  # reported as a fault; the projector keeps the last good image
+                fails += 1
+                self._stop.wait(_backoff_s(fails))
 
     # --- figures ------------------------------------------------------------------------------
     def stats(self) -> dict:
-        """Median per-stage times (ms) over the last frames, fps, latency, counters."""
+        """Median per-stage times (ms) over the last frames, fps, latency, counters and
+        the faults (:meth:`app.live.watchdog.FaultLog.stats`)."""
+        self._watch()
         with self._stats_lock:
             times = {k: list(v) for k, v in self._times.items()}
             shown = list(self._shown_at)
@@ -425,7 +626,8 @@ class LivePipeline:
         return {"stages_ms": med, "fps": fps,
                 "latency_ms": float(np.median(latency)) if latency else None,
                 "frames": self.frames, "dropped": self.dropped, "connected": self.connected,
-                "last_error": self.last_error, "notices": list(self.notices), "method": self.warper.method}
+                "last_error": self.last_error, "notices": list(self.notices), "method": self.warper.method,
+                **self._faults.stats()}
 
 
 def plane_at_projector_px(coarse: np.ndarray, us: np.ndarray, vs: np.ndarray, grid: ContentGrid, u: float,

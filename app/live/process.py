@@ -28,6 +28,19 @@ The child is started with ``spawn`` (never a fork of a process with a GUI). It
 starts in the background: :meth:`start` returns at once, frames follow once the
 child has imported its modules and built its warp (about 0.7 s on 2 cores). If the child fails,
 ``stats()["last_error"]`` says why and ``connected`` turns False. No Qt here.
+
+Faults (:mod:`app.live.watchdog`, as :class:`~app.live.pipeline.LivePipeline`'s): no thread
+here dies of an exception. The reader here reports the camera's errors (``read``), refuses
+malformed frame sets before they travel (``frame``), survives a disconnect (tells the
+child, and sends frames again when the camera is back: ``connected`` and a ``recovered``
+entry) and, with a watchdog thread, reports a stall (``stall_s``) and a child that takes
+frames but shows none (``stuck``, ``show_stall_s``); the child's own faults (its
+refinement, warp, content) come back through the pipe and are reported here; a projector
+that raises is a ``show`` fault. A child that dies is a ``child`` fault at once (its pipe
+closes); the projector keeps the last image (``on_disconnect="freeze"``) or goes black
+(``"blank"``), and the child is started again (0.5 s later; ``restarts`` times in a row at
+most: a child that ran for ``RESTART_RESET_S`` before it died starts a new row;
+``stats()["restarts"]`` counts them all), which clears the fault with its first frame.
 """
 
 from __future__ import annotations
@@ -44,9 +57,12 @@ import numpy as np
 
 from app.devices.base import DeviceDisconnected
 from app.live.seams import Refiner, RefinerSpec, ShownReporting, WarpReport
+from app.live.watchdog import FaultLog, Watchdog, describe, frame_problem
 
 #: frame slots in the shared file (one being filled, one being shown, one spare)
 SLOTS = 3
+#: a child that ran this long (s) before it died starts a new row of ``restarts``
+RESTART_RESET_S = 30.0
 
 
 class ProcessPipeline:
@@ -54,11 +70,14 @@ class ProcessPipeline:
     docstring). Arguments as :class:`~app.live.pipeline.LivePipeline`'s (``refiner``: the
     child builds the same, from its :class:`~app.live.seams.RefinerSpec`; this one is
     not used here); ``surface_max_w``: the refined depth comes back shrunk (nearest) to
-    at most this width (None: as it is)."""
+    at most this width (None: as it is); ``stall_s``, ``show_stall_s``: the watchdog's
+    limits (None: off); ``restarts``: how often in a row a child that died is started again."""
 
     def __init__(self, source, projector, cal, content, method: str = "geometric", view=None,
                  freeze_surface: bool = False, on_disconnect: str = "freeze", px_per_mm: float = 5.0,
-                 surface_max_w: int | None = None, window: int = 120, refiner=None) -> None:
+                 surface_max_w: int | None = None, window: int = 120, refiner=None,
+                 stall_s: float | None = 0.75, show_stall_s: float | None = 1.0, restarts: int = 3) -> None:
+        from app.live.pipeline import check_area_size
         from app.surface.area import ProjectionArea
         from app.warp import ContentGrid, Orthographic
 
@@ -74,6 +93,7 @@ class ProcessPipeline:
         self.cal = cal
         spec = RefinerSpec.default() if refiner is None else RefinerSpec.of(refiner)   # TypeError if not one
         self.area = ProjectionArea.from_calibration(cal)   # raises where the calibration has no area
+        check_area_size(self.area.size_mm, px_per_mm)
         self.grid = ContentGrid.for_area(self.area.size_mm, px_per_mm)
         #: the refiner the child refines with (its spec travels; this object stays here, unused)
         self.refiner: Refiner = spec.build() if refiner is None else refiner
@@ -120,6 +140,20 @@ class ProcessPipeline:
         self._slots: np.memmap | None = None
         self._path: str | None = None
         self._ready = threading.Event()
+        self._faults = FaultLog()
+        self._stall_s = None if stall_s is None else float(stall_s)
+        self._show_stall_s = None if show_stall_s is None else float(show_stall_s)
+        self._restarts_max = int(restarts)
+        self._restarts = 0
+        self._restarts_in_row = 0
+        self._spawned_at: float | None = None     # monotonic: the child running now was started
+        self._restart_at: float | None = None     # monotonic: when to start a dead child again
+        self._watchdog: Watchdog | None = None
+        self._watch_from: float | None = None     # monotonic: the child became ready
+        self._last_read_t: float | None = None
+        self._last_sent_t: float | None = None
+        self._last_shown_t: float | None = None
+        self._camera_lost = False
 
     # --- control --------------------------------------------------------------------------------
     def start(self) -> None:
@@ -127,11 +161,22 @@ class ProcessPipeline:
         child is ready). ``RuntimeError`` (with nothing left behind) if it cannot."""
         if self._proc is not None:
             raise RuntimeError("the live pipeline is already running")
-        w, h = self.projector.size
         self._stop.clear()
+        self._restarts = self._restarts_in_row = 0
+        self._restart_at = None
+        self._spawn()
+        if self._watchdog is None:
+            self._watchdog = Watchdog(self._watch).start()
+
+    def _spawn(self, again: bool = False) -> None:
+        """Start the child and the threads that talk to it (at start, and ``again`` after it
+        died: then ``connected`` turns True, and the ``child`` fault clears, with its first frame)."""
+        w, h = self.projector.size
         self._ready.clear()
+        self._watch_from = self._last_read_t = self._last_sent_t = self._last_shown_t = None
         self._dead = False
-        self.connected, self.last_error = True, None
+        if not again:
+            self.connected, self.last_error = True, None
         with self._out_cv:
             self._commands.clear()
             self._frame_msg = None
@@ -162,6 +207,7 @@ class ProcessPipeline:
             self._unlink()
             raise RuntimeError(f"the live pipeline's process could not start: {exc}") from exc
         self._proc = proc
+        self._spawned_at = time.monotonic()
         child.close()
         self._receiver = threading.Thread(target=self._receive_loop, name="live-receiver", daemon=True)
         self._sender = threading.Thread(target=self._send_loop, args=(self._conn,), name="live-sender", daemon=True)
@@ -179,6 +225,13 @@ class ProcessPipeline:
         end = time.monotonic() + timeout_s
         left = lambda: max(0.05, end - time.monotonic())  # noqa: E731
         self._stop.set()
+        if self._watchdog is not None:
+            self._watchdog.stop(left())        # after a restart it may be doing
+            self._watchdog = None
+        self._halt(left)
+
+    def _halt(self, left) -> None:
+        """End the child and the threads that talk to it (``left()``: seconds still allowed)."""
         if self._reader is not None:
             self._reader.join(left())
         self._send(("stop", None))
@@ -257,12 +310,63 @@ class ProcessPipeline:
             return
         self.connected = False
         self.last_error = why
+        self._faults.raise_fault("child", why)
+        now = time.monotonic()
+        if self._spawned_at is not None and now - self._spawned_at >= RESTART_RESET_S:
+            self._restarts_in_row = 0           # it ran a good while: a new row of restarts
+        if self._restarts_in_row < self._restarts_max:
+            self._restart_at = now + 0.5
         if self.on_disconnect == "blank":
-            w, h = self.projector.size
+            self._blank()
+
+    def _blank(self) -> None:
+        w, h = self.projector.size
+        try:
+            self.projector.show(np.zeros((h, w, 3), np.uint8))
+        except Exception:  # the projector itself fails: its next frame reports it
+            pass
+
+    def _fault(self, kind: str, message: str) -> None:
+        """Report a fault here; one that keeps frames from being shown blanks (``"blank"``)."""
+        self.last_error = message
+        if self._faults.raise_fault(kind, message) and kind in ("frame", "show") and self.on_disconnect == "blank":
+            self._blank()
+
+    def _watch(self) -> None:
+        """The watchdog (every 50 ms while running): a dead child started again; a stall;
+        frames sent to the child but none shown."""
+        from app.live.pipeline import START_GRACE_S
+
+        now = time.monotonic()
+        if self._restart_at is not None and now >= self._restart_at and not self._stop.is_set():
+            self._restart_at = None
+            self._restarts += 1
+            self._restarts_in_row += 1
+            self._halt(lambda: 2.0)
+            if self._stop.is_set():
+                return
             try:
-                self.projector.show(np.zeros((h, w, 3), np.uint8))
-            except Exception:
-                pass
+                self._spawn(again=True)
+            except RuntimeError as exc:
+                self._faults.raise_fault("child", str(exc))
+                if self._restarts_in_row < self._restarts_max:
+                    self._restart_at = time.monotonic() + 0.5
+            return
+        ready = self._watch_from
+        if ready is None or self._dead or self._camera_lost:
+            return
+        read, sent, shown = self._last_read_t, self._last_sent_t, self._last_shown_t
+        if self._stall_s is not None and not self._faults.is_active("stall", "read", "frame", "disconnected"):
+            since = now - (read if read is not None else ready)
+            if since > (self._stall_s if read is not None else max(self._stall_s, START_GRACE_S)):
+                self._fault("stall", f"no frame from the camera for {since:.1f} s (limit {self._stall_s:g} s)")
+        if (self._show_stall_s is not None and sent is not None
+                and not self._faults.is_active("stuck", "frame", "surface", "render", "warp", "show")):
+            ref = shown if shown is not None else ready
+            limit = self._show_stall_s if shown is not None else max(self._show_stall_s, START_GRACE_S)
+            if sent > ref and now - ref > limit:
+                self._fault("stuck", f"frames go to the live pipeline's process but none came back for "
+                                     f"{now - ref:.1f} s (limit {limit:g} s)")
 
     # --- what the GUI and the API change ---------------------------------------------------------
     @property
@@ -310,6 +414,7 @@ class ProcessPipeline:
         while not self._ready.is_set():            # frames before the child can take them are of no use
             if self._stop.wait(0.05) or (self._proc is not None and not self._proc.is_alive()):
                 return
+        fails = 0
         while not self._stop.is_set() and not self._dead:
             try:
                 fs = self.source.read(0.5)
@@ -318,8 +423,32 @@ class ProcessPipeline:
             except DeviceDisconnected as exc:
                 self.connected = False
                 self.last_error = str(exc) or type(exc).__name__
-                self._send(("disconnected", self.last_error))
-                return
+                self._faults.raise_fault("disconnected", f"camera lost: {self.last_error}")
+                if not self._camera_lost:
+                    self._camera_lost = True
+                    self._send(("disconnected", self.last_error))
+                if type(exc).__name__ == "RecordingEnded" or getattr(self.source, "status", None) == "ended":
+                    return                  # a recording that ended does not come back
+                self._stop.wait(0.1)        # asked again: a ResilientSource reopens the camera
+                continue
+            except Exception as exc:        # a driver error: reported, asked again
+                fails += 1
+                self._fault("read", f"camera read failed: {describe(exc)}")
+                self._stop.wait(min(0.01 * 2 ** min(fails, 6), 0.25))
+                continue
+            problem = frame_problem(fs, self.cal.depth.size)
+            if problem is not None:         # refused here, before it travels
+                fails += 1
+                self._fault("frame", f"frame refused: {problem}")
+                self._stop.wait(min(0.01 * 2 ** min(fails, 6), 0.25))
+                continue
+            fails = 0
+            self._last_read_t = time.monotonic()
+            self._camera_lost = False
+            if not self._dead:
+                self.connected = True
+            for k in ("read", "stall", "disconnected", "frame"):
+                self._faults.clear(k)
             t = time.perf_counter()
             take = getattr(self.source, "take_notices", None)
             for note in (take() if take is not None else ()):     # a damaged recording: the fault line
@@ -333,6 +462,7 @@ class ProcessPipeline:
                 for old in [k for k in self._sent if k < fid - 8]:
                     del self._sent[old]       # dropped by the child (it keeps only the newest)
             self._send(("frame", (fid, fs.depth_raw, float(fs.depth_unit_mm))), frame=True)
+            self._last_sent_t = time.monotonic()
 
     def _receive_loop(self) -> None:
         conn, slots = self._conn, self._slots
@@ -344,6 +474,7 @@ class ProcessPipeline:
                 return
             if kind == "ready":
                 self.warper.us, self.warper.vs, self.depth_roi = arg
+                self._watch_from = time.monotonic()
                 self._ready.set()
                 self._unlink()            # both processes have it mapped: nothing left behind
             elif kind == "shown":
@@ -356,6 +487,11 @@ class ProcessPipeline:
                 self._gone(arg)
             elif kind == "note":
                 self.last_error = arg
+            elif kind == "fault":         # the child's pipeline: a fault, or one that is over
+                if arg["kind"] == "recovered":
+                    self._faults.clear(arg.get("of", ""))
+                else:
+                    self._fault(arg["kind"], arg["message"])
             elif kind == "stopped":
                 self._gone("the live pipeline's process stopped by itself")   # (said only if not asked)
                 return
@@ -375,9 +511,15 @@ class ProcessPipeline:
         try:
             self.projector.show(slots[slot])
         except Exception as exc:   # that frame is not shown; the next may be
-            self.last_error = f"projector: {type(exc).__name__}: {exc}"
+            self._fault("show", f"the projector failed to show the frame: {describe(exc)}")
+            return
         finally:
             self._send(("free", slot))
+        self._last_shown_t = time.monotonic()
+        if self._dead is False and not self._camera_lost:
+            self.connected = True
+        for k in ("show", "stuck", "child"):
+            self._faults.clear(k)
         t = time.perf_counter()
         with self._stats_lock:
             if t_read is not None:
@@ -400,7 +542,7 @@ class ProcessPipeline:
                 "latency_ms": float(np.median(latency)) if latency else None, "frames": self.frames,
                 "dropped": max(0, self._next_id - self.frames - len(self._sent)), "connected": self.connected,
                 "last_error": self.last_error or child.get("last_error"), "notices": list(self.notices),
-                "method": self.warper.method}
+                "method": self.warper.method, "restarts": self._restarts, **self._faults.stats()}
 
 
 def _dumps(msg) -> bytes:
@@ -464,6 +606,7 @@ class _PipeSource:
     def put(self, item) -> None:
         with self._cv:
             self._newest = item
+            self._gone = None         # frames again: the camera is back
             self._cv.notify_all()
 
     def gone(self, why: str) -> None:
@@ -570,11 +713,13 @@ def _serve(conn, path: str, size, cal, freeze: bool, settings: dict) -> None:  #
         out.surface_max_w = settings.get("surface_max_w")
         report = lambda cid: send(("content_used", cid))  # noqa: E731
         cid, c = content
+        # its faults go to the parent; the parent's watchdog sees stalls and a stuck child
         pipe = LivePipeline(source, out, cal, _Told(cid, c, report), refiner=settings["refiner"].build(),
                             method=settings["method"],
                             view=settings["view"], px_per_mm=settings["px_per_mm"],
                             on_disconnect=settings["on_disconnect"], freeze_surface=freeze,
-                            window=settings["window"])
+                            window=settings["window"], stall_s=None, show_stall_s=None,
+                            on_fault=lambda entry: send(("fault", entry)))
         out.pipeline = pipe
     except Exception as exc:  # reported to the parent as text
         send(("error", f"the live pipeline could not start: {type(exc).__name__}: {exc}"))

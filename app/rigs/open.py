@@ -27,12 +27,15 @@ class OpenedRig:
 
 def open_rig(spec: str | RigSpec, *, surface: str = "wavy", scale: float = 1.0, seed: int = 0, streams=None,
              real_time: bool = True, loop: bool = False, fallback: bool = True, sim_config=None,
-             resilient: bool = False, need_color: bool = True, calibration=None) -> OpenedRig:
+             resilient: bool | None = None, need_color: bool = True, calibration=None) -> OpenedRig:
     """Open the rig ``spec`` names. ``realsense`` without a serial falls back to the
     virtual rig when no camera is connected or pyrealsense2 cannot load (if
-    ``fallback``), and says so in ``message``. With ``resilient``, a camera is wrapped
-    in a :class:`~app.devices.resilient.ResilientSource` that reconnects it when
-    librealsense reports the same serial again. A recording plays at its own resolution
+    ``fallback``), and says so in ``message``. A camera is wrapped in a
+    :class:`~app.devices.resilient.ResilientSource` that reconnects it when librealsense
+    reports the same serial again (``resilient``, None: yes; False: the bare source; the
+    camera's own methods, such as its exposure controls, stay reachable through the
+    wrapper). The virtual rig (it is never unplugged) and a recording (its end is the
+    end; its notices are passed on as they are) are never wrapped. A recording plays at its own resolution
     with its own intrinsics; one without colour is refused unless ``need_color=False``
     (the consumer needs depth alone: it is then played depth-only); a damaged one plays
     what is readable and says so in ``message`` (and through the source's
@@ -77,7 +80,7 @@ def open_rig(spec: str | RigSpec, *, surface: str = "wavy", scale: float = 1.0, 
     _refuse_other_calibration(calibration, src)
     msg = (f"{src.identity.name} {src.identity.serial} (firmware {src.identity.firmware}, "
            f"USB {getattr(src, 'usb_type', '?')})")
-    if resilient:
+    if resilient is None or resilient:
         src = resilient_camera(src, streams)
     return OpenedRig(src, None, "realsense", msg)
 

@@ -175,3 +175,40 @@ def test_a_recording_that_ends_is_reported_and_not_reopened():
     assert src.poll(0.1).status == ENDED and bus.opened == opened
     src.close()
     assert src.poll(0.1).status == "closed"
+
+
+def test_the_wrapped_cameras_controls_stay_reachable_and_open_rig_wraps_a_camera_by_default(monkeypatch):
+    """Issue 16: reconnect is the default for a real camera; its controls (the calibration
+    capture locks its exposure through them) are still there through the wrapper."""
+    import app.devices.realsense.source as rs_source
+    from app.rigs.open import open_rig
+
+    bus = Bus()
+
+    class Camera(FakeCamera):
+        def __init__(self, serial=None, streams=None):
+            super().__init__(bus, serial or "A1")
+
+        def set_auto_exposure(self, enabled, exposure=None, gain=None):
+            self.auto = enabled
+
+    class Watcher:
+        def present(self, serial=None):
+            return serial in bus.plugged
+
+    monkeypatch.setattr(rs_source, "RealSenseSource", Camera)
+    monkeypatch.setattr(rs_source, "DeviceWatcher", Watcher)
+    rig = open_rig("realsense", fallback=False)
+    src = rig.source
+    assert isinstance(src, ResilientSource) and rig.kind == "realsense"
+    src.set_auto_exposure(False)
+    assert src.source.auto is False
+    bus.script = ["unplug"]
+    with pytest.raises(DeviceDisconnected):
+        src.read(0.1)
+    with pytest.raises(AttributeError, match="disconnected"):
+        src.set_auto_exposure(True)
+    bus.plugged.add("A1")
+    src.reconnect_interval_s = 0.0
+    assert src.read(0.1).depth_raw[0, 0] == 1 and src.stats.reconnects == 1   # a new camera object
+    assert not isinstance(open_rig("realsense", fallback=False, resilient=False).source, ResilientSource)

@@ -153,7 +153,7 @@ def test_the_camera_going_away_blanks_or_freezes(setup):
 
 def test_a_dead_child_is_reported_and_nothing_is_left_behind(setup):
     before = set(glob.glob("/dev/shm/omnisurface-live-*"))
-    p, out = run_child(setup, GridContent(spacing_mm=50.0), 1, on_disconnect="blank")
+    p, out = run_child(setup, GridContent(spacing_mm=50.0), 1, on_disconnect="blank", restarts=0)
     assert set(glob.glob("/dev/shm/omnisurface-live-*")) == before   # unlinked once both had it mapped
     os.kill(p._proc.pid, 9)
     wait(lambda: not p.connected)
@@ -179,9 +179,11 @@ def test_a_child_that_fails_says_why(setup):
     p.source.gone.set()                          # on a held surface, a content is drawn at once
     wait(lambda: not p.connected)
     p.set_content(Failing())
-    wait(lambda: "cannot be drawn" in (p.stats()["last_error"] or ""))
-    assert "failed" in p.stats()["last_error"]
-    wait(lambda: not p._proc.is_alive())
+    wait(lambda: any("cannot be drawn" in f["message"] for f in p.stats()["active_faults"]))
+    # a fault beside the camera's loss (either may be the newest): the child goes on (issue 16)
+    render = [f for f in p.stats()["active_faults"] if f["kind"] == "render"]
+    assert len(render) == 1 and "failed" in render[0]["message"], p.stats()["active_faults"]
+    assert p._proc.is_alive()
     p.stop()
 
 

@@ -391,3 +391,29 @@ def test_gui_thread_stalls_while_live_runs(qtbot, win):
                     "from the machine's pauses")
     assert lenient < 50, f"a GUI stall of {lenient:.1f} ms that no pause of the machine explains"
     page.stop()
+
+
+def test_a_camera_fault_is_shown_on_the_live_page_and_clears_when_frames_come_again(qtbot, win, monkeypatch):
+    """Issue 16: the operator reads a fault of the live pipeline (here a driver error from
+    the camera's read) on the Live page within a second, in red, while no frame comes;
+    it goes once the camera delivers again and frames are shown."""
+    import time
+
+    page = win.live_page
+    start(qtbot, page)
+    source = page.pipeline.source
+    read = source.read
+
+    def broken(timeout_s=1.0):
+        raise RuntimeError("injected driver error")
+
+    monkeypatch.setattr(source, "read", broken)
+    t0 = time.monotonic()
+    qtbot.waitUntil(lambda: "FAULT: camera read failed: RuntimeError: injected driver error" in page.stats.text(),
+                    timeout=5000)
+    assert time.monotonic() - t0 < 1.5
+    assert "c00000" in page.stats.styleSheet()
+    monkeypatch.setattr(source, "read", read)
+    n = page.frames_shown
+    qtbot.waitUntil(lambda: page.frames_shown >= n + 10, timeout=20000)
+    assert "FAULT" not in page.stats.text() and page.stats.styleSheet() == ""

@@ -36,6 +36,7 @@ the pipeline's own ``last_frameset`` (no second reader on the camera).
 from __future__ import annotations
 
 import functools
+import time
 
 import numpy as np
 import pyqtgraph as pg
@@ -62,6 +63,8 @@ COLOURS = {"white": (255, 255, 255), "red": (0, 0, 255), "green": (0, 255, 0), "
            "yellow": (0, 255, 255), "cyan": (255, 255, 0)}
 #: the views are updated at most this often (the projector window gets every frame)
 VIEWS_MAX_FPS = 30.0
+#: while no projector frame comes, the figures and the fault line are read this often (s)
+STATS_IDLE_S = 0.2
 
 
 class LivePage(QWidget):
@@ -185,6 +188,7 @@ class LivePage(QWidget):
         self._click_map = None        # (coarse, us, vs, grid) of the frame on view
         #: projector frames handed to the projector window; updates of the views
         self.frames_shown = 0
+        self._stats_at = 0.0          # monotonic: the figures were read last
         self.views_shown = 0
 
         run = QHBoxLayout()
@@ -392,16 +396,23 @@ class LivePage(QWidget):
             self.frames_shown += 1
         self._show_views()
         p = self.pipeline
-        # the figures every 5th frame; and when no frame comes because the camera (or the
-        # pipeline's process) is gone, so that the operator reads why
-        if p is not None and (img is not None and self.frames_shown % 5 == 1 or img is None and not p.connected):
+        # the figures every 5th frame; and, while no frame comes (the camera or the
+        # pipeline's process gone, a stall, a fault), five times a second, so that the
+        # operator reads why
+        now = time.monotonic()
+        if p is not None and (img is not None and self.frames_shown % 5 == 1
+                              or img is None and now - self._stats_at >= STATS_IDLE_S):
+            self._stats_at = now
             s = p.stats()
             fps = f"{s['fps']:.1f}" if s["fps"] else "-"
             lat = f"{s['latency_ms']:.0f}" if s["latency_ms"] is not None else "-"
             st = ", ".join(f"{k[:-3]} {v:.1f}" for k, v in s["stages_ms"].items() if v is not None)
-            err = s["last_error"] or (self.feeder.last_error if self.feeder is not None else "")
+            fault = s.get("fault")
+            err = (f"FAULT: {fault['message']}" if fault else s["last_error"]) or \
+                (self.feeder.last_error if self.feeder is not None else "")
             self.stats.setText(f"{fps} fps, latency {lat} ms, {s['frames']} frames ({s['dropped']} dropped); "
                                f"stages (ms): {st}" + (f"; {err}" if err else ""))
+            self.stats.setStyleSheet("color: #c00000; font-weight: bold" if fault or not s["connected"] else "")
 
     def _show_views(self) -> None:
         v = self.feeder.take() if self.feeder is not None else None
