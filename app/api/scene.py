@@ -175,6 +175,8 @@ def prepare(spec: dict, T_plane_robot: np.ndarray | None = None) -> Prepared:
     center = np.asarray(center, np.float64)
     bgr = hex_to_bgr(spec.get("color"))
     symbol = None
+    if kind == "text":
+        check_drawable(spec["text"])
     if kind not in ("polygon", "image"):
         try:
             symbol = Symbol(kind, (float(center[0]), float(center[1])), wh, rot, bgr, spec.get("text", ""))
@@ -183,6 +185,17 @@ def prepare(spec: dict, T_plane_robot: np.ndarray | None = None) -> Prepared:
     return Prepared(kind=kind, spec=spec, center_mm=center, wh_mm=wh, rotation_deg=rot, bgr=bgr, points_mm=points,
                     image=image, blink_hz=float(spec.get("blink_hz", 0.0)),
                     ttl_s=float(ttl) if ttl is not None else None, symbol=symbol)
+
+
+def check_drawable(text: str, where: str = "text") -> None:
+    """Refuse (400, naming it) the first character the projector's font cannot draw: the
+    text is drawn with OpenCV's Hershey simplex font, which has printable ASCII only
+    (space to ``~``); anything else (CJK, accents, emoji, tabs, newlines) would come out
+    as ``?``."""
+    for i, ch in enumerate(text):
+        if not " " <= ch <= "~":
+            raise RequestError(f"{where}: character {ch!r} (U+{ord(ch):04X}) at {i} cannot be drawn: the projector's "
+                               "font has printable ASCII only (space to ~)", where=where)
 
 
 # --- drawing (by the content renderer) ------------------------------------------------------

@@ -54,6 +54,8 @@ _color = {"type": "string", "pattern": "^#[0-9a-fA-F]{6}$",
 _frame = {"type": "string", "enum": ["plane", "robot"], "default": "plane",
           "description": "coordinates in the plane frame (default) or the registered robot frame"}
 ID_PATTERN = "^[A-Za-z0-9_.:-]{1,%d}$" % LIMITS["id_chars"]
+# what the projector's font (OpenCV's Hershey simplex) can draw: printable ASCII
+TEXT_PATTERN = "^[ -~]*$"
 # base64 of a file starting with the PNG signature or a JPEG SOI marker
 IMAGE_B64_PATTERN = "^(iVBORw0KGgo|/9j/)[A-Za-z0-9+/]*={0,2}$"
 
@@ -75,7 +77,8 @@ SYMBOL = {
                     "description": "width, or [width, height]; for text the cap height"},
         "rotation_deg": {"type": "number", "minimum": -3600, "maximum": 3600},
         "color": _color,
-        "text": {"type": "string", "minLength": 1, "maxLength": LIMITS["text_chars"]},
+        "text": {"type": "string", "minLength": 1, "maxLength": LIMITS["text_chars"], "pattern": TEXT_PATTERN,
+                 "description": "printable ASCII (space to ~): the font has no other characters"},
         "points_mm": {"type": "array", "items": {"type": "array", "items": _coord, "minItems": 2, "maxItems": 3},
                       "minItems": 3, "maxItems": LIMITS["polygon_points"],
                       "description": "polygon vertices, (x, y) in the plane frame or (x, y, z) in the robot frame"},
@@ -202,14 +205,19 @@ def _json(schema):
 
 
 def _errors(*codes):
-    why = {"400": "malformed JSON, NaN or infinity, duplicate keys, or a value the schema refuses (says which)",
+    why = {"400": "malformed JSON, NaN or infinity, duplicate keys, nesting deeper than 16 levels, a number too "
+                  "long, a value the schema refuses, or text the projector's font cannot draw (says which)",
            "401": "missing or wrong bearer token",
            "403": "a request for another host name than 127.0.0.1, localhost or [::1] on a loopback service "
-                  "(a DNS-rebinding guard)", "404": "no such symbol", "409": "not possible now (says why)",
+                  "(a DNS-rebinding guard), or an Origin header that is neither the service's own nor allowed "
+                  "(serve --allow-origin)",
+           "404": "no such symbol", "408": "the body did not arrive in time",
+           "409": "not possible now (says why)",
            "413": "body or image too large", "415": "not JSON",
            "422": "well-formed but not usable: an image that does not decode, a matrix that is not rigid, "
                   "touches that name a mark twice or do not fit",
-           "429": "too many requests from this client (Retry-After)"}
+           "429": "too many requests from this client, or too many large bodies in flight (Retry-After)",
+           "503": "a large body could not be checked in time (Retry-After)"}
     return {c: {"description": why[c], **_json(_ref("Error"))} for c in codes}
 
 
@@ -221,7 +229,7 @@ def openapi() -> dict:
               "description": "names the client for heartbeats, rate limits and symbol ownership (default: its address)",
               "schema": {"type": "string", "pattern": ID_PATTERN}}
     ack = {"200": {"description": "applied", **_json(_ref("Ack"))}}
-    w = ("400", "401", "403", "413", "415", "422", "429")
+    w = ("400", "401", "403", "408", "413", "415", "422", "429", "503")
 
     def op(summary, body=None, ok=None, errors=w, params=(client,)):
         o = {"summary": summary, "parameters": list(params), "responses": {**(ok or ack), **_errors(*errors)}}
@@ -284,10 +292,11 @@ def openapi() -> dict:
 class RequestError(ValueError):
     """A request the API refuses: ``status`` (HTTP code) and a precise message."""
 
-    def __init__(self, message: str, status: int = 400, where: str = "") -> None:
+    def __init__(self, message: str, status: int = 400, where: str = "", headers: dict | None = None) -> None:
         super().__init__(message)
         self.status = status
         self.where = where
+        self.headers = headers          # extra response headers (Retry-After)
 
 
 def _no_constant(name):
@@ -304,10 +313,17 @@ def _no_duplicates(pairs):
 
 
 MAX_JSON_VALUES = 300_000      # a full scene of 256 polygons of 256 points fits
+MAX_JSON_DEPTH = 16            # the deepest request (a scene's polygon's point's coordinate) is 5 deep
+MAX_NUMBER = 1e15              # no request field takes more (the schema's own bounds are far lower)
 
 
-def parse_json(raw: bytes):
-    """Strict JSON: UTF-8, no NaN/Infinity, no duplicate keys, every float finite."""
+def parse_json(raw: bytes, schema: str | None = None):
+    """Strict JSON: UTF-8, no NaN/Infinity, no duplicate keys, every float finite,
+    at most ``MAX_JSON_DEPTH`` levels and ``MAX_JSON_VALUES`` values; integers of any
+    length (Python refuses more than 4300 digits) are one clear refusal too. With
+    ``schema`` (a name in ``SCHEMAS``), its size bounds (:func:`precheck`) are checked
+    right after parsing, before the walk over every value: an oversized body costs
+    its parse and little more."""
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError:
@@ -316,23 +332,111 @@ def parse_json(raw: bytes):
         value = json.loads(text, parse_constant=_no_constant, object_pairs_hook=_no_duplicates)
     except RequestError:
         raise
-    except (json.JSONDecodeError, RecursionError) as exc:
-        raise RequestError(f"malformed JSON: {getattr(exc, 'msg', exc)}") from None
+    except RecursionError:
+        raise RequestError(f"malformed JSON: nested deeper than {MAX_JSON_DEPTH} levels") from None
+    except json.JSONDecodeError as exc:
+        raise RequestError(f"malformed JSON: {exc.msg}") from None
+    except ValueError:                # int('9' * 5000): Python's int-string limit
+        raise RequestError(f"a number in the body is too long (numbers are at most {MAX_NUMBER:g})") from None
+    if schema is not None:
+        precheck(schema, value)
 
-    # every float finite (1e999 parses as inf without a constant), and not too many values
-    stack, n = [value], 0
+    # every float finite (1e999 parses as inf without a constant), not too deep, not too many values
+    stack, n = [(value, 0)], 0
     while stack:
-        v = stack.pop()
+        v, depth = stack.pop()
         n += 1
         if n > MAX_JSON_VALUES:
             raise RequestError(f"body has more than {MAX_JSON_VALUES} values", status=413)
         if isinstance(v, float) and not math.isfinite(v):
             raise RequestError("numbers must be finite")
-        if isinstance(v, dict):
-            stack.extend(v.values())
-        elif isinstance(v, list):
-            stack.extend(v)
+        if isinstance(v, (dict, list)):
+            if depth >= MAX_JSON_DEPTH:
+                raise RequestError(f"body nested deeper than {MAX_JSON_DEPTH} levels")
+            stack.extend((c, depth + 1) for c in (v.values() if isinstance(v, dict) else v))
     return value
+
+
+def _path(parts) -> str:
+    return "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in parts).lstrip(".")
+
+
+_JSON_TYPES = {"object": dict, "array": list, "string": str, "boolean": bool, "null": type(None)}
+
+
+def _type_ok(schema: dict, value) -> bool:
+    t = schema.get("type")
+    if t is None:
+        return True
+    for name in (t if isinstance(t, list) else [t]):
+        if name in ("number", "integer"):
+            if isinstance(value, (int, float)) and not isinstance(value, bool):
+                return True
+        elif isinstance(value, _JSON_TYPES[name]):
+            return True
+    return False
+
+
+def _bounds(schema: dict, value, path: list) -> str | None:
+    """The first size bound ``value`` breaks under ``schema`` (None: none): array
+    lengths (maxItems), string lengths (maxLength), object sizes (maxProperties), number
+    magnitudes (``MAX_NUMBER``); it looks only at what the schema can accept (an array
+    longer than maxItems is not looked into), so it costs at most what a valid body
+    does. Sound: a value it refuses, the schema refuses too."""
+    if "$ref" in schema:
+        schema = SCHEMAS[schema["$ref"].rsplit("/", 1)[1]]
+    for sub in schema.get("allOf", ()):
+        why = _bounds(sub, value, path)
+        if why:
+            return why
+    alts = schema.get("oneOf") or schema.get("anyOf")
+    if alts:
+        fits = [a for a in alts if _type_ok(a.get("$ref") and SCHEMAS[a["$ref"].rsplit("/", 1)[1]] or a, value)]
+        whys = [_bounds(a, value, path) for a in fits]
+        if fits and all(whys):
+            return whys[0]
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, (int, float)):
+        return f"{_path(path) or 'body'}: {str(value)[:20]}... is too large" if abs(value) > MAX_NUMBER else None
+    if isinstance(value, str):
+        n = schema.get("maxLength")
+        if n is not None and len(value) > n:
+            return f"{_path(path) or 'body'}: longer than {n} characters (is too long)"
+        return None
+    if isinstance(value, list):
+        n = schema.get("maxItems")
+        if n is not None and len(value) > n:
+            return f"{_path(path) or 'body'}: more than {n} items"
+        items = schema.get("items")
+        if isinstance(items, dict) and len(value) <= (n if n is not None else MAX_JSON_VALUES):
+            for i, v in enumerate(value):
+                why = _bounds(items, v, path + [i])
+                if why:
+                    return why
+        return None
+    if isinstance(value, dict):
+        n = schema.get("maxProperties")
+        if n is not None and len(value) > n:
+            return f"{_path(path) or 'body'}: more than {n} entries (too many properties)"
+        props, extra = schema.get("properties", {}), schema.get("additionalProperties")
+        for k, v in value.items():
+            sub = props.get(k, extra)
+            if isinstance(sub, dict):          # unknown keys (additionalProperties false): the schema says so
+                why = _bounds(sub, v, path + [k])
+                if why:
+                    return why
+    return None
+
+
+def precheck(name: str, value) -> None:
+    """Refuse (:class:`RequestError`, 400, ``where`` the path) a value that breaks one
+    of schema ``name``'s size bounds, stopping at the first: a walk of at most what a
+    valid body holds, before the full (and slower) schema check of :func:`validate`."""
+    why = _bounds(SCHEMAS[name], value, [])
+    if why:
+        where, _, _ = why.partition(": ")
+        raise RequestError(why, where="" if where == "body" else where)
 
 
 def _resolver_schema(name: str) -> dict:
@@ -344,7 +448,9 @@ _VALIDATORS = {name: Draft202012Validator(_resolver_schema(name)) for name in SC
 
 def validate(name: str, value) -> None:
     """Raise :class:`RequestError` with the most precise reason when ``value`` does not
-    match schema ``name`` (where: the JSON path of the offending value)."""
+    match schema ``name`` (where: the JSON path of the offending value). The size
+    bounds are checked first (:func:`precheck`): an oversized body is refused at once."""
+    precheck(name, value)
     v = _VALIDATORS[name]
     errors = sorted(itertools.islice(v.iter_errors(value), 50),
                     key=lambda e: (-len(e.absolute_path), str(e.message)))
@@ -353,8 +459,12 @@ def validate(name: str, value) -> None:
     e = errors[0]
     while e.context:                 # oneOf / allOf: the deepest reason
         e = sorted(e.context, key=lambda c: -len(c.absolute_path))[0]
-    where = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in e.absolute_path).lstrip(".")
+    where = _path(e.absolute_path)
     msg = e.message
+    if e.validator == "pattern" and e.validator_value == TEXT_PATTERN and isinstance(e.instance, str):
+        i, ch = next((i, c) for i, c in enumerate(e.instance) if not " " <= c <= "~")
+        msg = (f"character {ch!r} (U+{ord(ch):04X}) at {i} cannot be drawn: the projector's font has printable "
+               "ASCII only (space to ~)")
     if len(msg) > 160:                # the message starts with the (huge) value: say the rule instead
         vv = e.validator_value
         msg = {"maxProperties": f"more than {vv} entries (too many properties)",

@@ -3,13 +3,29 @@
 
 Safety, in the order a request meets it:
 
+0. connections: one that has not sent a whole request's headers within
+   ``idle_timeout_s`` (and an idle keep-alive one) is closed; a body not received
+   within ``BODY_TIMEOUT_S`` -> 408;
 1. body size: more than ``LIMITS["body_bytes"]`` -> 413 (aiohttp stops reading);
+1a. origin: a request (HTTP or the WebSocket) with an ``Origin`` header that is not the
+   service's own (``http://127.0.0.1:PORT``, ``http://localhost:PORT``,
+   ``http://[::1]:PORT``, or the host it was asked for) nor on the allow-list
+   (``allow_origins``, ``serve --allow-origin``) -> 403: a web page cannot read or
+   drive the service; requests without ``Origin`` (robots, curl) are not affected;
 2. auth: with a token set, ``Authorization: Bearer TOKEN`` compared in constant time
    (:func:`hmac.compare_digest`); missing or wrong -> 401, nothing changes;
 3. rate limit: a token bucket per client (``X-Client-Id`` header, else its address)
    -> 429 with ``Retry-After``;
-4. strict JSON (no NaN/Infinity, no duplicate keys) and the schema
-   (:mod:`app.api.schema`) -> 400 with the path of the offending value;
+3a. concurrency: a body larger than ``INLINE_BODY_BYTES`` counts as in flight from
+   its first byte to its validation's end; at most ``MAX_HEAVY_PER_CLIENT`` per client
+   id and ``MAX_HEAVY_PER_PEER`` per address, more -> 429 at once (``Retry-After``);
+4. strict JSON (no NaN/Infinity, no duplicate keys, bounded depth and numbers) and
+   the schema (:mod:`app.api.schema`) -> 400 with the path of the offending value; the
+   schema's size bounds are checked first (:func:`app.api.schema.precheck`: an
+   oversized body is refused after its parse, before the full check). Small bodies
+   (an arrow) are checked on the loop (well under a millisecond); larger ones in a
+   child process (:mod:`app.api.checker`), so that parsing them never holds this
+   process's GIL (the loop, the rendering pool, an in-process live pipeline);
 5. the symbols are prepared (images decoded, robot frame applied) before the scene
    changes; a scene replacement is all or nothing;
 6. the scene is rendered to a content image on a worker thread and handed to the
@@ -34,6 +50,7 @@ from collections import OrderedDict
 import numpy as np
 from aiohttp import WSMsgType, web
 
+from app.api.checker import BodyChecker
 from app.api.robot_frame import (MAX_REGISTRATION_RMS_MM, check_rigid, fit_rigid, from_record, mark_positions,
                                  robot_frame_record)
 from app.api.scene import RobotScene, decode_image
@@ -44,6 +61,13 @@ from app.live.seams import BlankableOutput, Pipeline
 
 MAX_CLIENTS_TRACKED = 1024
 MAX_WEBSOCKETS = 32
+#: bodies up to this size are validated on the loop (cheap); larger ones on the validation thread
+INLINE_BODY_BYTES = 2048
+#: larger bodies in flight at once: per client id, per peer address (the next one: 429 at once)
+MAX_HEAVY_PER_CLIENT = 2
+MAX_HEAVY_PER_PEER = 8
+#: seconds a request's body may take to arrive (then 408)
+BODY_TIMEOUT_S = 10.0
 
 
 class SceneContent:
@@ -275,15 +299,27 @@ class ApiService:
     Args:
         target: the :class:`ProjectionTarget`.
         token: the bearer token required on every request (None: no auth, loopback only).
-        rate_per_s, burst: each client's token bucket.
+        rate_per_s, burst: each client's token bucket (both > 0: ``ValueError``).
         clock: monotonic seconds (tests pass their own).
+        allow_origins: web origins (``http://host:port``) allowed besides the service's own.
+        idle_timeout_s: a connection that has not sent a request's headers within this
+            long (or idles that long between requests) is closed.
     """
 
     def __init__(self, target: ProjectionTarget, token: str | None = None, rate_per_s: float = 50.0,
-                 burst: float = 100.0, clock=time.monotonic, tick_s: float = 0.02) -> None:
+                 burst: float = 100.0, clock=time.monotonic, tick_s: float = 0.02, allow_origins=(),
+                 idle_timeout_s: float = 5.0) -> None:
+        if not (math.isfinite(rate_per_s) and rate_per_s > 0 and math.isfinite(burst) and burst > 0):
+            raise ValueError(f"the rate limit must be positive: rate {rate_per_s:g}/s, burst {burst:g}")
+        if not (math.isfinite(idle_timeout_s) and idle_timeout_s > 0):
+            raise ValueError(f"idle_timeout_s must be positive, got {idle_timeout_s:g}")
         self.target = target
         self.token = token
         self.rate, self.burst = float(rate_per_s), float(burst)
+        self.allow_origins = {normalize_origin(o) for o in allow_origins}
+        self.idle_timeout_s = float(idle_timeout_s)
+        self._heavy: dict[str, int] = {}              # client id / peer -> large bodies in flight
+        self.checker = BodyChecker()                  # larger bodies: parsed and validated in a child process
         self.clock = clock
         self.tick_s = tick_s
         self.scene = RobotScene(grid=target.grid)
@@ -368,6 +404,11 @@ class ApiService:
                 self.refused += 1             # DNS rebinding: a web page's request for another name
                 return _err(403, f"request for host {request.host[:80]!r}: this service answers only to "
                                  "127.0.0.1, localhost or [::1]")
+            origin = request.headers.get("Origin")
+            if origin is not None and not self._origin_ok(origin, request.host):
+                self.refused += 1             # a web page (any site) must not read the status or drive it
+                return _err(403, f"Origin {origin[:80]!r} is not allowed (only the service's own, or one given "
+                                 "with serve --allow-origin)")
             if self.token is not None and request.path != f"{PREFIX}/openapi.json":
                 auth = request.headers.get("Authorization", "")
                 given = auth[7:].strip() if auth[:7].lower() == "bearer " else ""
@@ -388,7 +429,7 @@ class ApiService:
             return await handler(request)
         except RequestError as exc:
             self.refused += 1
-            return _err(exc.status, str(exc), exc.where)
+            return _err(exc.status, str(exc), exc.where, headers=exc.headers)
         except web.HTTPException as exc:                  # 404, 405, 413 from aiohttp, as JSON
             if exc.status < 400:
                 raise
@@ -396,18 +437,52 @@ class ApiService:
             keep = {k: v for k, v in exc.headers.items() if k.lower() in ("allow", "retry-after")}
             return _err(exc.status, exc.reason or exc.text or "refused", headers=keep or None)
 
+    def _origin_ok(self, origin: str, host: str) -> bool:
+        o = normalize_origin(origin)
+        if o in self.allow_origins:
+            return True
+        own = {f"http://{h}:{self.port}" for h in ("127.0.0.1", "localhost", "[::1]")}
+        if not self._loopback:            # a remote service: a page it served itself, by the name it was asked
+            own.add(normalize_origin(f"http://{host}"))
+        return o in own
+
     async def _body(self, request, schema: str):
         if request.content_type != "application/json":
             raise RequestError(f"Content-Type must be application/json, got {request.content_type!r}", status=415)
-        try:
-            raw = await request.read()
-        except web.HTTPRequestEntityTooLarge:
-            raise RequestError(f"body larger than {LIMITS['body_bytes']} bytes", status=413) from None
-        def check():
-            value = parse_json(raw)
+        n = request.content_length
+        if n is not None and n <= INLINE_BODY_BYTES:
+            raw = await self._read(request)
+            value = parse_json(raw, schema)            # small: well under a millisecond, on the loop
             validate(schema, value)
             return value
-        return await asyncio.get_running_loop().run_in_executor(None, check)
+        raw_id = request.headers.get("X-Client-Id")
+        keys = (f"id:{raw_id if raw_id is not None and _ID_RE.fullmatch(raw_id) else 'addr:' + str(request.remote)}",
+                f"peer:{request.remote}")
+        for key, most in zip(keys, (MAX_HEAVY_PER_CLIENT, MAX_HEAVY_PER_PEER)):
+            if self._heavy.get(key, 0) >= most:
+                raise RequestError(f"at most {most} request bodies over {INLINE_BODY_BYTES} bytes in flight per "
+                                   f"{'client' if key.startswith('id:') else 'address'}: wait for an answer",
+                                   status=429, headers={"Retry-After": "1"})
+        for key in keys:
+            self._heavy[key] = self._heavy.get(key, 0) + 1
+        try:
+            raw = await self._read(request)
+            return await self.checker.check(schema, raw)
+        finally:
+            for key in keys:
+                left = self._heavy.get(key, 0) - 1
+                if left > 0:
+                    self._heavy[key] = left
+                else:
+                    self._heavy.pop(key, None)
+
+    async def _read(self, request) -> bytes:
+        try:
+            return await asyncio.wait_for(request.read(), BODY_TIMEOUT_S)
+        except web.HTTPRequestEntityTooLarge:
+            raise RequestError(f"body larger than {LIMITS['body_bytes']} bytes", status=413) from None
+        except asyncio.TimeoutError:
+            raise RequestError(f"the body did not arrive within {BODY_TIMEOUT_S:g} s", status=408) from None
 
     def _sid(self, request) -> str:
         sid = request.match_info["symbol_id"]
@@ -684,6 +759,7 @@ class ApiService:
 
     async def _on_shutdown(self, app) -> None:
         self._tick_task.cancel()
+        await self.checker.close()
         for ws in list(self._ws):
             await ws.close()
 
@@ -694,6 +770,9 @@ class ApiService:
         if self._thread is not None:
             raise RuntimeError("the API service is already running")
         self._started.clear()
+        from app.system.memory import give_back_large_blocks
+
+        give_back_large_blocks()   # large request bodies are given back when freed (a long-running process)
         self._loopback = host in ("127.0.0.1", "::1", "localhost")
         self._thread = threading.Thread(target=self._serve, args=(host, port), name="robot-api", daemon=True)
         self._thread.start()
@@ -716,7 +795,9 @@ class ApiService:
         asyncio.set_event_loop(loop)
 
         async def up():
-            self._runner = web.AppRunner(self.make_app(), access_log=None, handle_signals=False)
+            # keepalive_timeout also closes a connection that sends no (or part of a) request's headers
+            self._runner = web.AppRunner(self.make_app(), access_log=None, handle_signals=False,
+                                         keepalive_timeout=self.idle_timeout_s)
             await self._runner.setup()
             site = web.TCPSite(self._runner, host, port)
             await site.start()
@@ -779,6 +860,12 @@ def _loopback_host(host: str) -> bool:
     else:
         h = h.rsplit(":", 1)[0] if h.count(":") == 1 else h
     return h in ("127.0.0.1", "localhost", "::1")
+
+
+def normalize_origin(origin: str) -> str:
+    """An origin as compared: lower case, no trailing slash, no default port (80)."""
+    o = origin.strip().lower().rstrip("/")
+    return o[:-3] if o.startswith("http://") and o.endswith(":80") else o
 
 
 def validate_id(sid: str) -> None:

@@ -48,7 +48,12 @@ def add_serve_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--auth", action="store_true", help="require the bearer token on loopback too")
     p.add_argument("--token-file", type=Path, default=None,
                    help="token file (default: ~/.config/omnisurface/api-token, created 0600)")
-    p.add_argument("--rate", type=float, default=50.0, help="requests per second per client (burst: twice that)")
+    p.add_argument("--rate", type=float, default=50.0, help="requests per second per client (> 0; default 50)")
+    p.add_argument("--burst", type=float, default=None,
+                   help="requests a client may send at once before --rate applies (> 0; default twice --rate)")
+    p.add_argument("--allow-origin", action="append", default=[], metavar="URL",
+                   help="a web origin (http://host:port) whose pages may use the API (repeatable); requests "
+                        "with any other Origin header are refused (403), those without one are not affected")
     p.add_argument("--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
 
 
@@ -99,6 +104,28 @@ def auth_settings(host: str, allow_remote: bool, auth: bool, token_file) -> tupl
     return token, f"bearer token required: {'created' if created else 'read from'} {path} (mode 0600)"
 
 
+def rate_settings(rate: float, burst: float | None) -> tuple[float, float]:
+    """``(rate, burst)`` for the service (burst default: twice the rate). Raises
+    ``ValueError`` for a rate or burst that is not a positive finite number."""
+    import math
+
+    if not (math.isfinite(rate) and rate > 0):
+        raise ValueError(f"--rate must be a positive number of requests per second, got {rate:g}")
+    burst = 2.0 * rate if burst is None else burst
+    if not (math.isfinite(burst) and burst > 0):
+        raise ValueError(f"--burst must be a positive number of requests, got {burst:g}")
+    return rate, burst
+
+
+def check_origin(origin: str) -> str:
+    """An ``--allow-origin`` value: ``http(s)://host[:port]`` with nothing after (ValueError)."""
+    import re
+
+    if not re.fullmatch(r"https?://(\[[0-9a-fA-F:.]+\]|[A-Za-z0-9.-]+)(:[0-9]{1,5})?/?", origin):
+        raise ValueError(f"--allow-origin {origin!r}: give an origin as http://host:port (no path)")
+    return origin
+
+
 def headless_projector(rig, cal, out_png=None, every_s: float = 1.0):
     """The service's projector output: ``(projector, preview, where)``. With the virtual
     rig its projector; with a camera or a recording there is none (the calibration's
@@ -147,6 +174,8 @@ def run(args) -> int:
     from calibration.calfile import CalibrationFileError, load_calibration
 
     try:
+        rate, burst = rate_settings(args.rate, args.burst)
+        origins = [check_origin(o) for o in args.allow_origin]
         token, auth_line = auth_settings(args.host, args.allow_remote, args.auth, args.token_file)
         cal = load_calibration(args.calib)
     except (ValueError, PermissionError, CalibrationFileError) as exc:
@@ -203,7 +232,7 @@ def run(args) -> int:
     target = ProjectionTarget(pipeline, gate, device=device, calib_path=args.calib)
     if warning:
         target.extra_faults.append(f"calibration: {warning}")
-    service = ApiService(target, token=token, rate_per_s=args.rate, burst=2 * args.rate)
+    service = ApiService(target, token=token, rate_per_s=rate, burst=burst, allow_origins=origins)
     pipeline.start()
     try:
         url = service.start(args.host, args.port)

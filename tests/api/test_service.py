@@ -14,6 +14,7 @@ import pytest
 from api_fakes import content_px, make_service, service  # noqa: F401 (fixture)
 from app.api.client import ApiError, OmnisurfaceClient
 from app.api.schema import LIMITS
+from calibration.fileio import backups
 
 
 def raw(url, method, path, body: bytes | None, headers=None):
@@ -252,7 +253,7 @@ def test_robot_frame_registration_from_touches_is_saved_with_the_calibration(tmp
         assert not any(k.startswith("mark:") for k in c.symbols())
         saved = load_calibration(path)
         assert np.allclose(np.array(saved.robot_frame["T_plane_robot"])[:3, :3], R)
-        assert (tmp_path / "cal.json.bak").is_file()        # the previous file is kept
+        assert len(backups(path)) == 1                      # the previous file is kept, dated
         # a symbol in the robot frame lands where the transform says
         c.put_symbol("r", kind="target", position_mm=list(robot[2]), size_mm=10, frame="robot")
         assert content_px(pipe, marks[2, :2]).max() == 255
@@ -298,11 +299,11 @@ def test_review_fixes_auth_path_host_guard_marks_ownership_and_value_limit(tmp_p
         st, resp, _ = raw(url, "GET", "/status", None, {"Host": "evil.example:8765",
                                                          "Authorization": "Bearer t0k3n-0123456789abcdef"})
         assert st == 403 and "host" in resp["error"]
-        # a body with a huge number of values is refused by count, fast
+        # a body with a huge number of values is refused by the schema's bound, before any walk over them
         big = json.dumps({"kind": "polygon", "points_mm": [[1e6, 0]] * 200000}).encode()
         st, resp, _ = raw(url, "PUT", "/symbols/p", big, {"Content-Type": "application/json",
                                                           "Authorization": "Bearer t0k3n-0123456789abcdef"})
-        assert st == 413 and "values" in resp["error"]
+        assert st == 400 and resp["error"] == f"points_mm: more than {LIMITS['polygon_points']} items"
     finally:
         svc.stop()
 
