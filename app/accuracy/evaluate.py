@@ -161,6 +161,9 @@ def evaluate(cal, surface, method: str = "geometric", points: int = 40, seed: in
     from app.surface.area import DEFAULT_ASPECT, detect_projection_area
     from app.surface.refine import DepthRefiner
 
+    if cal.projector is None:
+        raise ValueError("a camera-only calibration (no projector) cannot be evaluated: the pre-warp needs the "
+                         "projector's calibration")
     t0 = time.perf_counter()
     say = progress or (lambda msg: None)
     rig = make_rig(surface, seed=seed, config=config)

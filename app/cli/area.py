@@ -17,7 +17,8 @@ import sys
 import time
 from pathlib import Path
 
-from app.cli.common import add_realism_arguments, fail
+from app.cli.common import (add_realism_arguments, check_out_file, fail, finite_float, nonempty, rig_scale,
+                            save_with_fallback, seed_int, spacing_mm)
 
 
 def register(sub) -> None:
@@ -28,22 +29,23 @@ def register(sub) -> None:
 def add_area_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calib", type=Path, required=True, metavar="IN.json",
                    help="a camera + projector calibration (omnisurface sim calibrate, calibrate procam, the GUI)")
-    p.add_argument("--rig", default="sim", metavar="sim|realsense[:SERIAL]|bag:FILE",
+    p.add_argument("--rig", type=nonempty, default="sim", metavar="sim|realsense[:SERIAL]|bag:FILE",
                    help="the camera; only the virtual rig (sim, the default) projects without a screen")
-    p.add_argument("--surface", default="wavy", help="virtual rig: plane, wavy, corner, floor, boxes or a .npy")
-    p.add_argument("--spacing", type=float, default=None, metavar="MM", help="virtual rig: .npy grid spacing")
-    p.add_argument("--sim-scale", type=float, default=1.0, metavar="F",
+    p.add_argument("--surface", type=nonempty, default="wavy",
+                   help="virtual rig: plane, wavy, corner, floor, boxes or a .npy")
+    p.add_argument("--spacing", type=spacing_mm, default=None, metavar="MM", help="virtual rig: .npy grid spacing")
+    p.add_argument("--sim-scale", type=rig_scale, default=1.0, metavar="F",
                    help="virtual rig resolution factor (the calibration's)")
-    p.add_argument("--seed", type=int, default=0, help="virtual rig: random seed")
+    p.add_argument("--seed", type=seed_int, default=0, help="virtual rig: random seed")
     add_realism_arguments(p)
     p.add_argument("--projector-screen", default=None, metavar="INDEX|NAME",
                    help="a real camera's projector screen (not available headless: use the GUI's step)")
-    p.add_argument("--aspect", type=float, default=None, metavar="W/H",
+    p.add_argument("--aspect", type=finite_float(0.1, 10), default=None, metavar="W/H",
                    help="the correction area's width / height (default 1.6, the paper's 400 x 250 mm)")
     p.add_argument("--out", type=Path, required=True, metavar="OUT.json",
                    help="the calibration with the projection area (written atomically)")
     p.add_argument("--overwrite", action="store_true",
-                   help="replace OUT if it exists (the old file is kept as OUT.json.bak)")
+                   help="replace OUT if it exists (the old file is kept as OUT.json.YYYYMMDD-HHMMSS.bak)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -87,6 +89,7 @@ def run(args) -> int:
     try:
         spec = RigSpec.parse(args.rig)
         cal = load_calibration(args.calib)
+        check_out_file(args.out, "calibration.json")
         check_writable([args.out], args.overwrite)
     except (ValueError, FileExistsError) as exc:       # CalibrationFileError is a ValueError
         return fail(str(exc))
@@ -134,14 +137,15 @@ def run(args) -> int:
     finally:
         rig.source.close()
     cal.set_projection_area(area)
-    out = save_calibration(cal, args.out)       # atomic; the input's other fields (cal.extra) kept
+    # atomic; the input's other fields (cal.extra) kept; beside it or in the temp folder if that fails
+    out, why = save_with_fallback(lambda path: save_calibration(cal, path), args.out)
     s = area_summary(area)
     if s["warning"]:
         _say(f"warning: {s['warning']}")
     if args.json:
         print(json.dumps({**s, "out": str(out), "seconds": round(time.perf_counter() - t0, 1)}))
-        return 0
+        return fail(why) if why else 0
     for line in summary_lines(s):
         print(line)
     print(f"wrote {out}")
-    return 0
+    return fail(why) if why else 0

@@ -10,7 +10,11 @@ from pathlib import Path
 import numpy as np
 
 from app import __version__
-from app.cli.common import add_realism_arguments, fail
+from app.cli.common import (add_realism_arguments, board_spec, check_out_file, fail, finite_float, nonempty,
+                            int_in, positive_int, rig_scale, save_with_fallback, seed_int, size_wxh, spacing_mm)
+
+#: the projector sizes ``--projector`` takes (px per side)
+PROJECTOR_SIDE = (16, 16384)
 
 
 def register(sub, sim_sub) -> None:
@@ -18,7 +22,7 @@ def register(sub, sim_sub) -> None:
     cal_sub = cal.add_subparsers(dest="calibrate_command")
     c = cal_sub.add_parser("camera", help="camera intrinsics from board images")
     c.add_argument("--images", type=Path, required=True, metavar="DIR", help="folder of board images")
-    c.add_argument("--board", required=True, metavar="SPEC",
+    c.add_argument("--board", type=board_spec, required=True, metavar="SPEC",
                    help="chess:COLSxROWS:SQUARE_MM (inner corners) or charuco:COLSxROWS:SQUARE_MM:MARKER_MM:DICT")
     c.add_argument("--model", default="standard", choices=["standard", "rational"],
                    help="distortion model: standard = k1 k2 p1 p2 k3, rational = + k4 k5 k6")
@@ -29,23 +33,28 @@ def register(sub, sim_sub) -> None:
     p.add_argument("--captures", type=Path, required=True, metavar="DIR",
                    help="one folder per board pose, each with the camera images in pattern order "
                         "(Gray code pairs, white, black), e.g. graycode_00.png ...")
-    p.add_argument("--projector", required=True, metavar="WxH", help="projector resolution, e.g. 1920x1080")
-    p.add_argument("--board", required=True, metavar="SPEC")
-    p.add_argument("--step", type=int, default=1, help="Gray code pattern step (projector px per stripe)")
+    p.add_argument("--projector", type=size_wxh(*PROJECTOR_SIDE), required=True, metavar="WxH",
+                   help=f"projector resolution, e.g. 1920x1080 ({PROJECTOR_SIDE[0]} to {PROJECTOR_SIDE[1]} px a side)")
+    p.add_argument("--board", type=board_spec, required=True, metavar="SPEC")
+    p.add_argument("--step", type=positive_int, default=1, help="Gray code pattern step (projector px per stripe)")
     p.add_argument("--camera", type=Path, default=None, metavar="FILE.json",
                    help="camera intrinsics from an earlier calibration (default: from the white images)")
-    p.add_argument("--black-thr", type=float, default=40.0, help="white - black contrast a lit pixel needs")
-    p.add_argument("--white-thr", type=float, default=5.0, help="pattern - inverse difference a bit needs")
+    p.add_argument("--black-thr", type=finite_float(0, 255), default=40.0,
+                   help="white - black contrast a lit pixel needs")
+    p.add_argument("--white-thr", type=finite_float(0, 255), default=5.0,
+                   help="pattern - inverse difference a bit needs")
     p.add_argument("--out", type=Path, required=True, metavar="FILE.json")
     p.add_argument("--json", action="store_true")
 
     s = sim_sub.add_parser("calibrate", help="the whole calibration flow on the virtual rig")
-    s.add_argument("--surface", default="plane", help="plane, wavy, corner, floor, boxes, or a .npy height map")
-    s.add_argument("--spacing", type=float, default=None, metavar="MM")
-    s.add_argument("--poses", type=int, default=12, help="board poses with Gray code (default 12)")
-    s.add_argument("--camera-views", type=int, default=12, help="extra camera-only board views (default 12)")
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--scale", type=float, default=1.0, help="device resolution factor (default 1)")
+    s.add_argument("--surface", type=nonempty, default="plane",
+                   help="plane, wavy, corner, floor, boxes, or a .npy height map")
+    s.add_argument("--spacing", type=spacing_mm, default=None, metavar="MM")
+    s.add_argument("--poses", type=positive_int, default=12, help="board poses with Gray code (default 12)")
+    s.add_argument("--camera-views", type=int_in(0, 1000), default=12,
+                   help="extra camera-only board views (default 12)")
+    s.add_argument("--seed", type=seed_int, default=0)
+    s.add_argument("--scale", type=rig_scale, default=1.0, help="device resolution factor (default 1)")
     add_realism_arguments(s)
     s.add_argument("--no-area", action="store_true",
                    help="skip the projection-area step (by default it follows on the same rig, so that the file "
@@ -71,6 +80,7 @@ def cmd_camera(args) -> int:
     from calibration.errors import CalibrationError
 
     try:
+        check_out_file(args.out, "camera.json")
         spec = BoardSpec.parse(args.board)
         if not args.images.is_dir():
             raise CalibrationError(f"image folder not found: {args.images}")
@@ -83,15 +93,15 @@ def cmd_camera(args) -> int:
     report = res.report()
     cal = Calibration.for_camera(res.model, board=str(spec), report=report,
                                  device=device_record("images", str(args.images.name)), app_version=__version__)
-    save_calibration(cal, args.out)
+    written, why = save_with_fallback(lambda path: save_calibration(cal, path), args.out)
     out = {"rms_px": res.rms_px, "K": res.model.K.tolist(), "dist": res.model.dist.tolist(),
            "image_size": list(res.model.size), "views_used": len(res.views_used),
            "views_rejected": report["views_rejected"], "worst_view": report["worst_view"],
            "per_view_rms_px": report["per_view_rms_px"], "std": report["std"],
-           "coverage_fraction": report["coverage_fraction"], "out": str(args.out)}
+           "coverage_fraction": report["coverage_fraction"], "out": str(written)}
     if args.json:
         print(json.dumps(out))
-        return 0
+        return fail(why) if why else 0
     K = res.model.K
     print(f"camera calibrated from {len(res.views_used)} views: RMS {res.rms_px:.3f} px "
           f"(worst {report['worst_view']}: {res.per_view_rms_px[report['worst_view']]:.3f} px)")
@@ -101,8 +111,8 @@ def cmd_camera(args) -> int:
     print(f"  image coverage {100 * report['coverage_fraction']:.0f} % of an 8x6 grid")
     for r in report["views_rejected"]:
         print(f"  rejected {r['view']}: {r['reason']}")
-    print(f"wrote {args.out}")
-    return 0
+    print(f"wrote {written}")
+    return fail(why) if why else 0
 
 
 def _procam_json(cal, pc) -> dict:
@@ -113,24 +123,16 @@ def _procam_json(cal, pc) -> dict:
             "baseline_mm": pc.baseline_mm, "angle_deg": pc.angle_deg, "warnings": pc.warnings}
 
 
-def _parse_projector(text: str) -> tuple[int, int]:
-    from calibration.errors import CalibrationError
-
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise CalibrationError(f"--projector must be WIDTHxHEIGHT, e.g. 1920x1080, got {text!r}")
-    return w, h
-
-
-def _is_pattern_folder(paths: list[Path], first_pattern: np.ndarray) -> bool:
+def _is_pattern_folder(paths: list[Path], first_pattern) -> bool:
     """Whether a pose folder holds the projected patterns themselves (its first image is the first pattern)."""
     import cv2
 
     if not paths:
         return False
     first = cv2.imread(str(paths[0]), cv2.IMREAD_GRAYSCALE)
-    return first is not None and first.shape == first_pattern.shape and np.array_equal(first, first_pattern)
+    if first is None or first.shape != first_pattern()[:2]:
+        return False
+    return np.array_equal(first, first_pattern(True))
 
 
 def _procam_poses(args, spec, layout):
@@ -146,7 +148,17 @@ def _procam_poses(args, spec, layout):
     folders = sorted(p for p in args.captures.iterdir() if p.is_dir())
     if not folders:
         raise CalibrationError(f"no pose folders in {args.captures} (one folder per board pose)")
-    first_pattern = patterns((w, h), step)[0]
+    made = []
+
+    def first_pattern(image: bool = False):
+        """The first pattern's shape, or the pattern (made once, and only for an image of
+        its shape: a big projector's whole sequence is gigabytes)."""
+        if not image:
+            return h, w
+        if not made:
+            made.append(patterns((w, h), step)[0])
+        return made[0]
+
     poses, dets, lines = [], [], []
     cam_size = None
     for folder in folders:
@@ -197,8 +209,12 @@ def cmd_procam(args) -> int:
     from calibration.procam import MIN_POSES, calibrate_procam
 
     try:
+        check_out_file(args.out, "calibration.json")
         spec = BoardSpec.parse(args.board)
-        w, h = _parse_projector(args.projector)
+        w, h = args.projector
+        if 2 * args.step > min(w, h):
+            raise CalibrationError(f"--step {args.step} leaves fewer than 2 stripes across a {w}x{h} projector "
+                                   f"(at most {min(w, h) // 2})")
         layout = GrayCodeLayout((w, h), args.step)
         if not args.captures.is_dir():
             raise CalibrationError(f"captures folder not found: {args.captures}")
@@ -215,12 +231,12 @@ def cmd_procam(args) -> int:
 
     cal = Calibration.for_procam(pc, board=str(spec), poses=poses, camera_report=cam_report,
                                  device=device_record("images", args.captures.name), app_version=__version__)
-    save_calibration(cal, args.out)
+    written, why = save_with_fallback(lambda path: save_calibration(cal, path), args.out)
     out = _procam_json(cal, pc)
-    out["out"] = str(args.out)
+    out["out"] = str(written)
     if args.json:
         print(json.dumps(out))
-        return 0
+        return fail(why) if why else 0
     for ln in lines:
         print(ln)
     print(f"camera RMS {pc.camera_rms_px:.3f} px, projector RMS {pc.projector_rms_px:.3f} px, "
@@ -230,8 +246,8 @@ def cmd_procam(args) -> int:
           f"baseline {pc.baseline_mm:.1f} mm, angle {pc.angle_deg:.1f} deg")
     for wmsg in pc.warnings:
         print(f"  warning: {wmsg}")
-    print(f"wrote {args.out}")
-    return 0
+    print(f"wrote {written}")
+    return fail(why) if why else 0
 
 
 def cmd_sim_calibrate(args) -> int:
@@ -244,6 +260,7 @@ def cmd_sim_calibrate(args) -> int:
     from calibration.errors import CalibrationError
 
     try:
+        check_out_file(args.out, "calibration.json")
         surface = load_surface(args.surface, args.spacing)
     except ValueError as exc:
         return fail(str(exc))
@@ -268,20 +285,20 @@ def cmd_sim_calibrate(args) -> int:
         return fail(str(exc))
     errors = compare_to_truth(cal, rig)
     cal.reports["vs_truth"] = errors
-    save_calibration(cal, args.out)
+    written, why = save_with_fallback(lambda path: save_calibration(cal, path), args.out)
     pr = cal.reports["procam"]
     out = {"camera": _camera_json(cal.camera, cal.reports["camera"]["rms_px"]),
            "projector": _camera_json(cal.projector, pr["projector_rms_px"]), "stereo_rms_px": pr["stereo_rms_px"],
            "R_proj_color": cal.T_proj_color[:3, :3].tolist(), "t_proj_color_mm": cal.T_proj_color[:3, 3].tolist(),
            "poses_used": pr["poses_used"], "vs_truth": errors, "seconds": round(time.perf_counter() - t0, 1),
-           "surface": surface.name, "out": str(args.out)}
+           "surface": surface.name, "out": str(written)}
     area = None if cal.projection_area is None else area_summary(ProjectionArea.from_calibration(cal))
     out["area"] = area
     if area is not None and area["warning"]:
         print(f"omnisurface sim calibrate: warning: {area['warning']}", file=sys.stderr)
     if args.json:
         print(json.dumps(out))
-        return 0
+        return fail(why) if why else 0
     e = errors
     print(f"virtual rig '{surface.name}', {pr['poses_used']} poses, {time.perf_counter() - t0:.0f} s")
     print(f"  camera RMS {cal.reports['camera']['rms_px']:.3f} px, projector RMS {pr['projector_rms_px']:.3f} px, "
@@ -296,8 +313,8 @@ def cmd_sim_calibrate(args) -> int:
             f"--sim-scale {args.scale:g} --out FILE.json adds it")
     for line in summary_lines(area) if area is not None else [hint]:
         print(f"  {line}")
-    print(f"wrote {args.out}")
-    return 0
+    print(f"wrote {written}")
+    return fail(why) if why else 0
 
 
 def dispatch(args) -> int:

@@ -7,7 +7,8 @@ import json
 import sys
 from pathlib import Path
 
-from app.cli.common import fail
+from app.cli.common import (check_out_file, fail, finite_float, int_in, nonempty, rig_scale, seed_int, size_wxh,
+                            spacing_mm)
 
 
 def register(sub) -> None:
@@ -16,17 +17,22 @@ def register(sub) -> None:
     d.add_argument("--json", action="store_true", help="print one JSON object")
 
     r = sub.add_parser("record", help="record a camera or the virtual rig to a .db3 (rosbag2) file")
-    r.add_argument("--rig", default="realsense", metavar="RIG", help="realsense[:SERIAL] or sim (default: realsense)")
-    r.add_argument("--seconds", type=float, required=True, metavar="N", help="length of the recording")
+    r.add_argument("--rig", type=nonempty, default="realsense", metavar="RIG",
+                   help="realsense[:SERIAL] or sim (default: realsense)")
+    r.add_argument("--seconds", type=finite_float(hi=86400), required=True, metavar="N",
+                   help="length of the recording")
     r.add_argument("--out", type=Path, required=True, metavar="FILE.db3")
     r.add_argument("--overwrite", action="store_true", help="replace FILE if it exists")
-    r.add_argument("--surface", default="wavy", help="virtual rig: plane, wavy, corner, floor, boxes or a .npy")
-    r.add_argument("--spacing", type=float, default=None, metavar="MM", help="virtual rig: .npy grid spacing")
-    r.add_argument("--scale", type=float, default=1.0, help="virtual rig: resolution factor (default 1)")
-    r.add_argument("--seed", type=int, default=0, help="virtual rig: random seed")
-    r.add_argument("--depth", default="848x480", metavar="WxH", help="camera: depth mode (default 848x480)")
-    r.add_argument("--color", default="1280x720", metavar="WxH", help="camera: colour mode (default 1280x720)")
-    r.add_argument("--fps", type=int, default=30, help="camera: frame rate (default 30)")
+    r.add_argument("--surface", type=nonempty, default="wavy",
+                   help="virtual rig: plane, wavy, corner, floor, boxes or a .npy")
+    r.add_argument("--spacing", type=spacing_mm, default=None, metavar="MM", help="virtual rig: .npy grid spacing")
+    r.add_argument("--scale", type=rig_scale, default=1.0, help="virtual rig: resolution factor (default 1)")
+    r.add_argument("--seed", type=seed_int, default=0, help="virtual rig: random seed")
+    r.add_argument("--depth", type=size_wxh(16, 4096), default="848x480", metavar="WxH",
+                   help="camera: depth mode (default 848x480)")
+    r.add_argument("--color", type=size_wxh(16, 4096), default="1280x720", metavar="WxH",
+                   help="camera: colour mode (default 1280x720)")
+    r.add_argument("--fps", type=int_in(1, 300), default=30, help="camera: frame rate (default 30)")
 
 
 def dispatch(args) -> int | None:
@@ -36,16 +42,6 @@ def dispatch(args) -> int | None:
     if args.command == "record":
         return cmd_record(args)
     return None
-
-
-def _size(text: str, what: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-        if w > 0 and h > 0:
-            return w, h
-    except ValueError:
-        pass
-    raise ValueError(f"--{what} must look like 848x480, got {text!r}")
 
 
 def cmd_devices(args) -> int:
@@ -88,6 +84,7 @@ def cmd_record(args) -> int:
             raise ValueError("--rig bag:FILE is already a recording; copy the file instead")
         if not args.seconds > 0:
             raise ValueError("--seconds must be positive")
+        check_out_file(args.out, "recording.db3")
         check_output(args.out, args.overwrite)
     except (ValueError, FileExistsError) as exc:
         return fail(str(exc))
@@ -125,8 +122,7 @@ def _record_camera(args, serial) -> int:
     from app.devices.realsense.source import NoDevice, StreamConfig
 
     try:
-        streams = StreamConfig(depth_size=_size(args.depth, "depth"), color_size=_size(args.color, "color"),
-                               fps=args.fps)
+        streams = StreamConfig(depth_size=args.depth, color_size=args.color, fps=args.fps)
         print(f"opening the camera to record {args.seconds:g} s ({streams.describe()}) to {args.out} ...",
               file=sys.stderr)
         path, n = record_camera(args.out, args.seconds, serial, streams, overwrite=args.overwrite)

@@ -3,23 +3,26 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
 import numpy as np
 
 from app import __version__
-from app.cli.common import add_realism_arguments, fail, print_result
+from app.cli.common import (CliParser, add_realism_arguments, board_spec, check_out_dir, fail, nonempty,
+                            positive_int, print_result, rig_scale, seed_int, spacing_mm)
 
 
 def _add_surface_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--surface", default="wavy", help="plane, wavy, corner, floor, boxes, or a .npy height map (mm)")
-    p.add_argument("--spacing", type=float, default=None, metavar="MM", help="grid spacing of a .npy height map")
-    p.add_argument("--seed", type=int, default=0, help="random seed (frames are deterministic from it)")
+    p.add_argument("--surface", type=nonempty, default="wavy",
+                   help="plane, wavy, corner, floor, boxes, or a .npy height map (mm)")
+    p.add_argument("--spacing", type=spacing_mm, default=None, metavar="MM", help="grid spacing of a .npy height map")
+    p.add_argument("--seed", type=seed_int, default=0, help="random seed (frames are deterministic from it)")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="omnisurface", description="Distortion-free projection onto non-flat "
+    parser = CliParser(prog="omnisurface", description="Distortion-free projection onto non-flat "
                                      "workspaces with a projector and a RealSense D435.")
     parser.add_argument("--version", action="version", version=f"omnisurface {__version__}")
     sub = parser.add_subparsers(dest="command")
@@ -30,18 +33,18 @@ def build_parser() -> argparse.ArgumentParser:
     _add_surface_args(r)
     r.add_argument("--projector-image", type=Path, default=None, metavar="PNG",
                    help="image the projector shows (default: a grid test pattern)")
-    r.add_argument("--board", default=None, metavar="SPEC",
+    r.add_argument("--board", type=board_spec, default=None, metavar="SPEC",
                    help="also place a calibration board, e.g. chess:9x6:25 or charuco:5x7:40:20:DICT_6X6_250")
     r.add_argument("--noise-free", action="store_true", help="no depth or sensor noise")
     add_realism_arguments(r)
-    r.add_argument("--scale", type=float, default=1.0, help="resolution factor of every device (default 1)")
+    r.add_argument("--scale", type=rig_scale, default=1.0, help="resolution factor of every device (default 1)")
     r.add_argument("--out", type=Path, required=True, metavar="DIR")
     r.add_argument("--overwrite", action="store_true", help="replace files already in DIR")
 
     b = sim_sub.add_parser("bench", help="time the virtual rig's frames on this machine")
-    b.add_argument("--surface", default="wavy")
-    b.add_argument("--frames", type=int, default=15, help="frames timed per figure (median reported)")
-    b.add_argument("--scale", type=float, default=1.0)
+    b.add_argument("--surface", type=nonempty, default="wavy")
+    b.add_argument("--frames", type=positive_int, default=15, help="frames timed per figure (median reported)")
+    b.add_argument("--scale", type=rig_scale, default=1.0)
     b.add_argument("--json", action="store_true", help="print one JSON object")
     add_realism_arguments(b)
 
@@ -79,8 +82,9 @@ def cmd_sim_render(args) -> int:
     out: Path = args.out
     names = ["color.png", "depth_mm.png", "depth_colour.png", "truth.json"]
     try:
+        check_out_dir(out)
         check_writable([out / n for n in names], args.overwrite)
-    except FileExistsError as exc:
+    except (ValueError, FileExistsError) as exc:
         return fail(str(exc))
     rig = make_rig(surface, args.scale, args.seed, noise_free=args.noise_free, realism=args.realism,
                    device_seed=args.device_seed)
@@ -131,6 +135,29 @@ def cmd_sim_bench(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; every refusal and failure is one ``omnisurface: error:`` line on
+    stderr (set ``OMNISURFACE_DEBUG=1`` to see the traceback of an unexpected one)."""
+    try:
+        return _run(argv)
+    except SystemExit as exc:                   # argparse: --help, --version, a refused argument
+        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else fail(str(exc.code)))
+    except KeyboardInterrupt:
+        print("omnisurface: interrupted", file=sys.stderr)
+        return 130
+    except MemoryError:
+        if os.environ.get("OMNISURFACE_DEBUG"):
+            raise
+        fail("out of memory: the inputs ask for more than this machine has (a smaller --scale or input?)")
+        return 1
+    except Exception as exc:  # noqa: BLE001 - the last resort: one line, never a traceback
+        if os.environ.get("OMNISURFACE_DEBUG"):
+            raise
+        fail(f"unexpected {type(exc).__name__}: {' '.join(str(exc).split())[:300]} "
+             "(OMNISURFACE_DEBUG=1 shows where; please report it)")
+        return 1
+
+
+def _run(argv: list[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command == "sim" and args.sim_command == "render":

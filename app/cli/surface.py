@@ -5,10 +5,12 @@ Registered by :mod:`app.cli.main` (``register(subparsers)``, ``dispatch(args)``)
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 
-from app.cli.common import add_realism_arguments, fail, print_result
+from app.cli.common import (add_realism_arguments, check_out_dir, check_out_file, fail, finite_float, int_in,
+                            nonempty, positive_int, print_result, rig_scale, seed_int, spacing_mm)
 
 COMMANDS = ("evaluate", "bench", "demo")
 
@@ -19,12 +21,13 @@ def register(sub) -> None:
     src.add_argument("--calib", type=Path, metavar="FILE.json", help="the calibration under test")
     src.add_argument("--truth-calibration", action="store_true",
                      help="use the virtual rig's exact calibration (the error floor of the warp itself)")
-    e.add_argument("--surface", default="wavy", help="plane, wavy, corner, floor, boxes, or a .npy height map (mm)")
-    e.add_argument("--spacing", type=float, default=None, metavar="MM", help="grid spacing of a .npy height map")
+    e.add_argument("--surface", type=nonempty, default="wavy",
+                   help="plane, wavy, corner, floor, boxes, or a .npy height map (mm)")
+    e.add_argument("--spacing", type=spacing_mm, default=None, metavar="MM", help="grid spacing of a .npy height map")
     e.add_argument("--method", choices=("geometric", "paper"), default="geometric")
-    e.add_argument("--points", type=int, default=40, help="number of target points (default 40)")
-    e.add_argument("--seed", type=int, default=0, help="seed of the rig's noise and of the targets")
-    e.add_argument("--scale", type=float, default=1.0,
+    e.add_argument("--points", type=int_in(1, 10000), default=40, help="number of target points (default 40)")
+    e.add_argument("--seed", type=seed_int, default=0, help="seed of the rig's noise and of the targets")
+    e.add_argument("--scale", type=rig_scale, default=1.0,
                    help="resolution factor of the virtual rig (must match the calibration; default 1)")
     e.add_argument("--view", default=None, metavar="X,Y,Z",
                    help="perspective viewing model: the eye in the plane frame (mm); default orthographic")
@@ -34,10 +37,11 @@ def register(sub) -> None:
     add_realism_arguments(e)
 
     b = sub.add_parser("bench", help="time the live path (refine + warp map + remap) against one remap")
-    b.add_argument("--frames", type=int, default=10000, help="frames timed (default 10000, also the RSS window)")
+    b.add_argument("--frames", type=positive_int, default=10000,
+                   help="frames timed (default 10000, also the RSS window)")
     b.add_argument("--method", choices=("geometric", "paper"), default="geometric")
-    b.add_argument("--surface", default="wavy")
-    b.add_argument("--threads", type=int, default=None, help="OpenCV threads (default: OpenCV's choice)")
+    b.add_argument("--surface", type=nonempty, default="wavy")
+    b.add_argument("--threads", type=int_in(1, 1024), default=None, help="OpenCV threads (default: OpenCV's choice)")
     b.add_argument("--full-depth", action="store_true",
                    help="refine the whole depth frame, not only the part the projector's rays can cross")
     b.add_argument("--json", action="store_true", help="print one JSON object")
@@ -45,9 +49,10 @@ def register(sub) -> None:
 
     d = sub.add_parser("demo", help="headless demo on the virtual rig: calibrate, area, live, evaluate, pictures")
     d.add_argument("--out", type=Path, required=True, metavar="DIR")
-    d.add_argument("--surface", default="wavy")
-    d.add_argument("--seconds", type=float, default=3.0, help="how long the live pipeline runs (default 3)")
-    d.add_argument("--scale", type=float, default=1.0, help="resolution factor of the virtual rig (default 1)")
+    d.add_argument("--surface", type=nonempty, default="wavy")
+    d.add_argument("--seconds", type=finite_float(0, 86400, lo_open=True), default=3.0,
+                   help="how long the live pipeline runs (default 3)")
+    d.add_argument("--scale", type=rig_scale, default=1.0, help="resolution factor of the virtual rig (default 1)")
     dsrc = d.add_mutually_exclusive_group()
     dsrc.add_argument("--truth-calibration", action="store_true",
                       help="use the rig's exact calibration instead of calibrating it")
@@ -101,17 +106,23 @@ def cmd_evaluate(args) -> int:
             cal = load_calibration(args.calib)
         except CalibrationFileError as exc:
             return fail(str(exc))
+        if cal.projector is None:
+            return fail(f"{args.calib} is a camera-only calibration (no projector): evaluate needs a camera + "
+                        "projector calibration (omnisurface sim calibrate, calibrate procam, or the GUI)")
     view = None
     if args.view:
         try:
             eye = tuple(float(v) for v in args.view.split(","))
+            if not all(math.isfinite(v) and abs(v) <= 1e5 for v in eye):
+                raise ValueError(f"each coordinate must be a finite number of mm within 100 m, got {args.view}")
             view = Perspective(eye)
         except ValueError as exc:
             return fail(f"--view: expected X,Y,Z in mm with Z > 0 ({exc})")
     if args.plot is not None:
         try:
+            check_out_file(args.plot, "fig7.png")
             check_writable([args.plot], args.overwrite)
-        except FileExistsError as exc:
+        except (ValueError, FileExistsError) as exc:
             return fail(str(exc))
     try:
         cfg = _rig_config(args, cal)
@@ -153,8 +164,9 @@ def cmd_demo(args) -> int:
     from app.io import check_writable
 
     try:
+        check_out_dir(args.out)
         check_writable([args.out / n for n in DEMO_FILES], args.overwrite)
-    except FileExistsError as exc:
+    except (ValueError, FileExistsError) as exc:
         return fail(str(exc))
     if args.seconds <= 0:
         return fail("--seconds must be positive")

@@ -20,6 +20,24 @@ AlbedoFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 BUILTIN_NAMES = ("plane", "wavy", "corner", "floor", "boxes")
 
+#: what a height map may be (another is refused before any work, in one line): its
+#: heights (mm, either side of the base plane; the devices are 0.5 m above it), its grid
+#: spacing (mm), its samples, and the march steps per ray its slopes and height range
+#: take (:func:`march_steps`; 800 steps took 18 s for one frame at --scale 0.25)
+MAX_HEIGHT_MM = 1e4
+SPACING_RANGE_MM = (0.01, 1000.0)
+MAX_SAMPLES = 8192 * 8192
+MAX_MARCH_STEPS = 2000
+
+
+def march_steps(span_mm: float, max_slope: float, step_mm: float) -> float:
+    """About how many steps a ray caster's march (:mod:`app.sim.raycast`) takes through a
+    height field ``span_mm`` tall: a step is the height above the surface over
+    ``1 + slope x 0.5`` (rays up to 30 degrees off the normal), never shorter than
+    ``step_mm``; so about ``(1 + slope / 2) ln(span / step)`` steps, at most ``span / step``."""
+    n = span_mm / step_mm
+    return float(min(n, (1.0 + 0.5 * max_slope) * np.log1p(n)))
+
 
 def constant_albedo(bgr=(0.8, 0.8, 0.8)) -> AlbedoFn:
     c = np.asarray(bgr, dtype=np.float32)
@@ -170,13 +188,26 @@ def from_heightmap(heights: np.ndarray, spacing_mm: float, name: str = "heightma
     origin (the footprint's centre); heights are interpolated bilinearly and the
     base plane continues at height 0 beyond the map's edge.
     """
-    H = np.asarray(heights, dtype=np.float64)
-    if H.ndim != 2 or min(H.shape) < 2:
-        raise ValueError(f"height map must be a 2-D array of at least 2x2, got shape {H.shape}")
+    raw = heights if isinstance(heights, np.ndarray) else np.asarray(heights)
+    if raw.dtype.kind not in "iuf":
+        raise ValueError(f"height map {name}: dtype {raw.dtype} is not real numbers; give heights in mm as a "
+                         "float or integer array")
+    if raw.ndim != 2 or min(raw.shape) < 2:
+        raise ValueError(f"height map must be a 2-D array of at least 2x2, got shape {raw.shape}")
+    if raw.size > MAX_SAMPLES:
+        raise ValueError(f"height map {name}: {raw.shape[0]}x{raw.shape[1]} samples, at most {MAX_SAMPLES} "
+                         "are taken (resample it at a coarser spacing)")
+    lo, hi = SPACING_RANGE_MM
+    if not (np.isfinite(spacing_mm) and lo <= spacing_mm <= hi):
+        raise ValueError(f"height map spacing must be {lo:g} to {hi:g} mm, got {spacing_mm:g}")
+    H = np.asarray(raw, dtype=np.float64)
     if not np.all(np.isfinite(H)):
         raise ValueError("height map contains NaN or inf")
-    if not spacing_mm > 0:
-        raise ValueError(f"height map spacing must be positive, got {spacing_mm}")
+    peak = float(np.abs(H).max())
+    if peak > MAX_HEIGHT_MM:
+        raise ValueError(f"height map {name}: heights reach {peak:.4g} mm, at most {MAX_HEIGHT_MM:g} mm "
+                         "either side of the base plane (are they in mm?)")
+    step_mm = min(0.5, spacing_mm / 2)
     rows, cols = H.shape
     x0 = -(cols - 1) / 2 * spacing_mm
     y0 = -(rows - 1) / 2 * spacing_mm
@@ -200,8 +231,13 @@ def from_heightmap(heights: np.ndarray, spacing_mm: float, name: str = "heightma
     gy = np.abs(np.diff(H, axis=0)).max() / spacing_mm
     gx = np.abs(np.diff(H, axis=1)).max() / spacing_mm
     z_range = (min(0.0, float(H.min())) - 0.5, max(0.0, float(H.max())) + 0.5)
+    steps = march_steps(z_range[1] - z_range[0], float(np.hypot(gx, gy)), step_mm)
+    if steps > MAX_MARCH_STEPS:
+        raise ValueError(f"height map {name}: slopes up to {np.hypot(gx, gy):.3g} over a {peak:.4g} mm height at "
+                         f"{spacing_mm:g} mm spacing take about {steps:.0f} ray-march steps per pixel, at most "
+                         f"{MAX_MARCH_STEPS} are taken (a smoother map, or is the spacing right?)")
     return Surface(name, height, albedo or constant_albedo(), z_range, float(np.hypot(gx, gy)),
-                   step_mm=min(0.5, spacing_mm / 2))
+                   step_mm=step_mm)
 
 
 def albedo_from_image(image: np.ndarray, spacing_mm: float, outside=(0.8, 0.8, 0.8)) -> AlbedoFn:
@@ -249,7 +285,7 @@ def load_surface(spec: str, spacing_mm: float | None = None) -> Surface:
         if spacing_mm is None:
             raise ValueError(f"height map {path.name}: give its grid spacing in mm (--spacing MM)")
         try:
-            H = np.load(path, allow_pickle=False)
+            H = np.load(path, allow_pickle=False, mmap_mode="r")   # its dtype and shape checked before reading
         except Exception as exc:  # noqa: BLE001 - any unreadable file gets one clear message
             raise ValueError(f"cannot read height map {path}: {exc}") from None
         return from_heightmap(H, spacing_mm, name=path.stem)

@@ -14,6 +14,7 @@ from app.sim import make_rig as make_virtual_rig
 from app.surface.area import detect_projection_area
 from app.warp.geometry import invert_T, transform
 from calibration.calfile import Calibration, load_calibration, save_calibration
+from calibration.fileio import backups
 
 REPO = Path(__file__).resolve().parents[2]
 SCALE = 0.25
@@ -176,4 +177,4 @@ def test_an_existing_out_is_kept_unless_overwrite(tmp_path, capsys):
     rc, err = run_main(capsys, *args, "--overwrite")
     assert rc == 0, err
     assert load_calibration(out).projection_area["size_mm"][0] > 300
-    assert (tmp_path / "out.json.bak").read_text() == "precious\n"             # the old file is kept
+    assert [p.read_text() for p in backups(out)] == ["precious\n"]           # the old file is kept, dated
