@@ -62,7 +62,7 @@ def _rss_mb() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-class _BankSource:
+class BankSource:
     """A frame source that serves pre-rendered depth frames (and one colour frame) at
     ``1 / period_s`` frames per second (a camera faster than the pipeline: it always
     finds a fresh frame and drops the others as stale)."""
@@ -128,7 +128,7 @@ def run_live(cal, area, scene, depth_raw: list, unit_mm: float, frames: int, met
     from app.live.pipeline import LivePipeline
     from app.surface.refine import DepthRefiner
 
-    src = _BankSource(cal, depth_raw, unit_mm, 1.0 / camera_fps)
+    src = BankSource(cal, depth_raw, unit_mm, 1.0 / camera_fps)
     proj = _NullProjector(cal.projector.size)
     live = LivePipeline(src, proj, cal, scene, area=area, refiner=DepthRefiner(mode="default"), method=method,
                         step=step, pipelined=pipelined, window=max(120, min(frames, 5000)), crop_depth=crop_depth)

@@ -58,6 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
     cli_refine.register(sub)
     from app.cli import serve as cli_serve
     cli_serve.register(sub)
+    from app.cli import soak as cli_soak
+    cli_soak.register(sub)
     from app.cli import budget as cli_budget
     cli_budget.register(sub)
     from app.cli import area as cli_area
@@ -194,6 +196,9 @@ def _run(argv: list[str] | None) -> int:
     if args.command == "api-bench":
         from app.cli import serve as cli_serve
         return cli_serve.run_bench(args)
+    if args.command == "soak":
+        from app.cli import soak as cli_soak
+        return cli_soak.dispatch(args)
     parser.print_help()
     return 0
 
