@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 import sys
 
-from app.cli.common import finite_float, nonempty, rig_scale
+from app.cli.common import fail, finite_float, nonempty, rig_scale
 
 
 def register(sub) -> None:
@@ -31,8 +31,11 @@ def dispatch(args) -> int:
     def say(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
-    res = run_soak(minutes=args.minutes, surface=args.surface, scale=args.scale, fps=args.fps,
-                   pipeline=args.pipeline, hostile=not args.no_hostile, period_s=args.period, progress=say)
+    try:
+        res = run_soak(minutes=args.minutes, surface=args.surface, scale=args.scale, fps=args.fps,
+                       pipeline=args.pipeline, hostile=not args.no_hostile, period_s=args.period, progress=say)
+    except (ValueError, RuntimeError, OSError) as exc:   # a surface that does not exist, a port, no child
+        return fail(str(exc))
     if args.json:
         print(json.dumps(res, indent=2))
     else:

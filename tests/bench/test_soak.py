@@ -73,3 +73,10 @@ def test_soak_refuses_bad_arguments_in_one_line(argv, fragment, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2
     assert len(err) == 1 and err[0].startswith("omnisurface: error:") and fragment in err[0]
+
+
+def test_an_unknown_surface_is_one_error_line_after_the_progress(capsys):
+    rc = main(["soak", "--surface", "nosuch", "--minutes", "0.1"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and err[-1].startswith("omnisurface: error: unknown surface 'nosuch'")
+    assert not any("Traceback" in line for line in err)
