@@ -11,6 +11,7 @@ from PySide6.QtGui import QAction, QColor, QKeySequence
 from PySide6.QtWidgets import (QFileDialog, QHBoxLayout, QLabel, QListWidget, QListWidgetItem, QMainWindow,
                                QMessageBox, QPushButton, QStackedWidget, QVBoxLayout, QWidget)
 
+from app.rigs.match import calibration_mismatch as stream_mismatch
 from app.rigs.match import describe_device, device_mismatch
 from app.session import STEPS, DeviceChoice, Event, Session, StepStatus, mark_steps_from_calibration
 from calibration.calfile import CalibrationFileError, load_calibration, save_calibration
@@ -236,7 +237,7 @@ class MainWindow(QMainWindow):
         cal, dev = self.session.calibration, self.controller.device
         if cal is None or dev is None:
             return ""
-        return device_mismatch(cal.device, getattr(dev.source, "identity", None))
+        return _mismatch(cal, dev.source)
 
     def _check_connected_device(self, _what: str) -> None:
         """A camera connected while a calibration is loaded: say so if it is another device's."""
@@ -296,7 +297,7 @@ class MainWindow(QMainWindow):
         if self.controller.device is None:
             return False
         source = self.controller.device.source
-        mismatch = device_mismatch(cal.device, getattr(source, "identity", None))
+        mismatch = _mismatch(cal, source)
         name = Path(path).name
         if cal.projection_area is None:
             if loaded and (mismatch or live):
@@ -476,3 +477,10 @@ def device_from_settings(settings: QSettings) -> DeviceChoice | None:
         return DeviceChoice.parse(str(spec), surface=str(settings.value("surface", "wavy")))
     except ValueError:
         return None
+
+
+def _mismatch(cal, source) -> str:
+    """Why calibration ``cal`` does not belong to camera ``source`` ("" when it does): made
+    with another device (the serials), else made for other stream sizes (the depth or
+    colour model's size against the stream's, both named)."""
+    return device_mismatch(cal.device, getattr(source, "identity", None)) or stream_mismatch(cal, source) or ""

@@ -104,3 +104,28 @@ def test_file_open_of_another_devices_calibration_warns_naming_both(qtbot, setti
     assert w.open_calibration(str(ours)) and len(warned) == 1    # this device's own: no warning
     assert "although" not in w.statusBar().currentMessage()
     w.close()
+
+
+def test_file_open_of_a_calibration_for_another_depth_size_warns_naming_both(qtbot, settings, tmp_path,
+                                                                             plane_calibration_json):
+    """Issue 16: a calibration whose depth model is not the connected camera's depth stream
+    size (same device) is loaded with a warning naming both sizes, and never offered for
+    Live without saying so."""
+    from calibration.models import CameraModel
+
+    w = window(qtbot, settings)
+    warned = []
+    w.show_warning = lambda title, text: warned.append((title, text))
+    w.answer = False
+    connect(qtbot, w)
+    cal = calibration_from_json(plane_calibration_json)
+    d = cal.depth
+    cal.depth = CameraModel(d.K, d.dist, (d.size[0] * 2, d.size[1] * 2), d.name)
+    path = save_calibration(cal, tmp_path / "bigger.json")
+    assert w.open_calibration(str(path))
+    (W, H), (w2, h2) = d.size, cal.depth.size
+    assert len(warned) == 1
+    text = warned[0][1]
+    assert f"depth model is {w2}x{h2} px" in text and f"depth stream {W}x{H} px" in text, text
+    assert "although" in w.statusBar().currentMessage()
+    w.close()
