@@ -93,7 +93,6 @@ class _Shown:
     def __init__(self, size) -> None:
         self.size = tuple(size)
         self.times: list[float] = []
-        self.bad = 0           # frames that were neither black nor a whole image (none expected)
 
     def show(self, image) -> None:
         self.times.append(time.monotonic())

@@ -53,7 +53,7 @@ reopens the camera by itself), holds the surface meanwhile and marks ``connected
 again when frames flow (only the end of a recording ends the reader). While running, a
 watchdog thread reports a stall (no frame from the camera for ``stall_s``) and a stuck
 show path (frames come in but none is shown for ``show_stall_s``); both clear when
-frames come or are shown again. The first frame gets :data:`START_GRACE_S` for both.
+frames come or are shown again. The first frame gets :data:`app.live.watchdog.START_GRACE_S` for both.
 A projection area whose content grid would be absurd is refused at construction
 (:func:`check_area_size`). Only the part of the depth frame that the projector's rays can cross
 (between 250 mm and 2 m) is refined (``crop_depth``; ``surface_mm`` is that crop,
@@ -74,14 +74,11 @@ import numpy as np
 
 from app.devices.base import DeviceDisconnected
 from app.live.seams import Refiner, RefinerSpec
-from app.live.watchdog import FaultLog, Watchdog, describe, frame_problem
+from app.live.watchdog import (PROCESSING, START_GRACE_S, FaultLog, Watchdog, backoff_s, describe, frame_problem,
+                               show_black, source_ended)
 from app.warp import ContentGrid, Orthographic, make_warper, pick_step
 
 STAGES = ("refine_ms", "intersect_ms", "upsample_ms", "render_ms", "remap_ms", "show_ms", "total_ms")
-#: the faults of one frame's processing: while one is active the frame is not shown
-PROCESSING = ("frame", "surface", "render", "warp", "show")
-#: how long the first frame may take (the warp's first build) before a stall or stuck fault
-START_GRACE_S = 5.0
 #: the largest projection area side (mm) and content grid (pixels) a pipeline takes
 MAX_AREA_MM = 20000.0
 MAX_GRID_PX = 64_000_000
@@ -105,17 +102,6 @@ def check_area_size(size_mm, px_per_mm: float) -> None:
     if gw * gh > MAX_GRID_PX:
         raise ValueError(f"projection_area.size_mm [{w:g}, {h:g}] at {ppm:g} px/mm makes a content grid of "
                          f"{gw}x{gh} px (more than {MAX_GRID_PX / 1e6:g} Mpx); lower px_per_mm")
-
-
-def _backoff_s(fails: int) -> float:
-    """The wait after ``fails`` failures in a row (20 ms doubling up to 250 ms): a loop
-    whose every frame fails does not spin."""
-    return min(0.01 * 2 ** min(fails, 6), 0.25)
-
-
-def _ended(exc: Exception, source) -> bool:
-    """The source will not come back: the end of a recording."""
-    return type(exc).__name__ == "RecordingEnded" or getattr(source, "status", None) == "ended"
 
 
 class LivePipeline:
@@ -391,21 +377,14 @@ class LivePipeline:
         self.last_error = str(exc) or type(exc).__name__
         self._faults.raise_fault("disconnected", f"camera lost: {self.last_error}")
         if first and self.on_disconnect == "blank":
-            self._blank()
+            show_black(self.projector)
             # "freeze": the projector keeps showing the last image
-
-    def _blank(self) -> None:
-        w, h = self.projector.size
-        try:
-            self.projector.show(np.zeros((h, w, 3), np.uint8))
-        except Exception:  # the projector itself fails: its next frame reports it (a "show" fault)
-            pass
 
     def _fault(self, kind: str, message: str) -> None:
         """Report a fault of ``kind``; a processing fault blanks the output (``"blank"``)."""
         self.last_error = message
         if self._faults.raise_fault(kind, message) and kind in PROCESSING and self.on_disconnect == "blank":
-            self._blank()
+            show_black(self.projector)
 
     def _frame_in(self) -> None:
         """A frame set came from the camera: it is there (again), not stalled."""
@@ -514,14 +493,14 @@ class LivePipeline:
                 self._disconnected(exc)
                 with self._cv:
                     self._cv.notify_all()
-                if _ended(exc, self.source):
+                if source_ended(exc, self.source):
                     return                  # a recording that ended does not come back
                 self._stop.wait(0.1)        # asked again: a ResilientSource reopens the camera
                 continue
             except Exception as exc:        # a driver error: reported, asked again
                 fails += 1
                 self._fault("read", f"camera read failed: {describe(exc)}")
-                self._stop.wait(_backoff_s(fails))
+                self._stop.wait(backoff_s(fails))
                 continue
             fails = 0
             self._frame_in()         # only this thread marks it (a frame read before the device
@@ -553,7 +532,7 @@ class LivePipeline:
                 fails = 0
             except Exception:  # reported as a fault; the next frame is tried
                 fails += 1
-                self._stop.wait(_backoff_s(fails))
+                self._stop.wait(backoff_s(fails))
 
     def _surface_loop(self) -> None:
         """Pipelined, first stage: the next frame's surface and coarse map, computed
@@ -574,7 +553,7 @@ class LivePipeline:
                 fails = 0
             except Exception:  # reported as a fault; nothing goes to the show thread
                 fails += 1
-                self._stop.wait(_backoff_s(fails))
+                self._stop.wait(backoff_s(fails))
                 continue
             finally:
                 self._surface_busy = False
@@ -610,7 +589,7 @@ class LivePipeline:
                 fails = 0
             except Exception:  # reported as a fault; the projector keeps the last good image
                 fails += 1
-                self._stop.wait(_backoff_s(fails))
+                self._stop.wait(backoff_s(fails))
 
     # --- figures ------------------------------------------------------------------------------
     def stats(self) -> dict:

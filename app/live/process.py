@@ -57,7 +57,8 @@ import numpy as np
 
 from app.devices.base import DeviceDisconnected
 from app.live.seams import Refiner, RefinerSpec, ShownReporting, WarpReport
-from app.live.watchdog import FaultLog, Watchdog, describe, frame_problem
+from app.live.watchdog import (PROCESSING, START_GRACE_S, FaultLog, Watchdog, backoff_s, describe, frame_problem,
+                               show_black, source_ended)
 
 #: frame slots in the shared file (one being filled, one being shown, one spare)
 SLOTS = 3
@@ -317,26 +318,17 @@ class ProcessPipeline:
         if self._restarts_in_row < self._restarts_max:
             self._restart_at = now + 0.5
         if self.on_disconnect == "blank":
-            self._blank()
-
-    def _blank(self) -> None:
-        w, h = self.projector.size
-        try:
-            self.projector.show(np.zeros((h, w, 3), np.uint8))
-        except Exception:  # the projector itself fails: its next frame reports it
-            pass
+            show_black(self.projector)
 
     def _fault(self, kind: str, message: str) -> None:
         """Report a fault here; one that keeps frames from being shown blanks (``"blank"``)."""
         self.last_error = message
         if self._faults.raise_fault(kind, message) and kind in ("frame", "show") and self.on_disconnect == "blank":
-            self._blank()
+            show_black(self.projector)
 
     def _watch(self) -> None:
         """The watchdog (every 50 ms while running): a dead child started again; a stall;
         frames sent to the child but none shown."""
-        from app.live.pipeline import START_GRACE_S
-
         now = time.monotonic()
         if self._restart_at is not None and now >= self._restart_at and not self._stop.is_set():
             self._restart_at = None
@@ -361,7 +353,7 @@ class ProcessPipeline:
             if since > (self._stall_s if read is not None else max(self._stall_s, START_GRACE_S)):
                 self._fault("stall", f"no frame from the camera for {since:.1f} s (limit {self._stall_s:g} s)")
         if (self._show_stall_s is not None and sent is not None
-                and not self._faults.is_active("stuck", "frame", "surface", "render", "warp", "show")):
+                and not self._faults.is_active("stuck", *PROCESSING)):
             ref = shown if shown is not None else ready
             limit = self._show_stall_s if shown is not None else max(self._show_stall_s, START_GRACE_S)
             if sent > ref and now - ref > limit:
@@ -427,20 +419,20 @@ class ProcessPipeline:
                 if not self._camera_lost:
                     self._camera_lost = True
                     self._send(("disconnected", self.last_error))
-                if type(exc).__name__ == "RecordingEnded" or getattr(self.source, "status", None) == "ended":
+                if source_ended(exc, self.source):
                     return                  # a recording that ended does not come back
                 self._stop.wait(0.1)        # asked again: a ResilientSource reopens the camera
                 continue
             except Exception as exc:        # a driver error: reported, asked again
                 fails += 1
                 self._fault("read", f"camera read failed: {describe(exc)}")
-                self._stop.wait(min(0.01 * 2 ** min(fails, 6), 0.25))
+                self._stop.wait(backoff_s(fails))
                 continue
             problem = frame_problem(fs, self.cal.depth.size)
             if problem is not None:         # refused here, before it travels
                 fails += 1
                 self._fault("frame", f"frame refused: {problem}")
-                self._stop.wait(min(0.01 * 2 ** min(fails, 6), 0.25))
+                self._stop.wait(backoff_s(fails))
                 continue
             fails = 0
             self._last_read_t = time.monotonic()

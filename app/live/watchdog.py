@@ -36,6 +36,10 @@ import numpy as np
 
 #: history entries kept (newest last)
 HISTORY = 50
+#: the faults of one frame's processing: while one is active the frame is not shown
+PROCESSING = ("frame", "surface", "render", "warp", "show")
+#: how long the first frame may take (the warp's first build) before a stall or stuck fault
+START_GRACE_S = 5.0
 
 
 class FaultLog:
@@ -108,6 +112,27 @@ def describe(exc: BaseException) -> str:
     """``Type: message`` of an exception (the type alone when it says nothing)."""
     text = str(exc)
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def backoff_s(fails: int) -> float:
+    """The wait after ``fails`` failures in a row (20 ms doubling up to 250 ms): a loop
+    whose every frame fails does not spin."""
+    return min(0.01 * 2 ** min(fails, 6), 0.25)
+
+
+def source_ended(exc: Exception, source) -> bool:
+    """The source will not come back: the end of a recording."""
+    return type(exc).__name__ == "RecordingEnded" or getattr(source, "status", None) == "ended"
+
+
+def show_black(projector) -> None:
+    """Blank ``projector`` (one that raises doing so is left as it is: its next frame
+    reports it, a ``show`` fault)."""
+    w, h = projector.size
+    try:
+        projector.show(np.zeros((h, w, 3), np.uint8))
+    except Exception:  # noqa: BLE001 - see the docstring
+        pass
 
 
 def frame_problem(frames, depth_size: tuple[int, int]) -> str | None:

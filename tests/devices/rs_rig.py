@@ -184,3 +184,15 @@ class Sink:
 
     def show(self, image):
         self.last = image
+
+
+def assert_librealsense_refuses(path, match: str) -> None:
+    """librealsense's own playback refuses the recording at ``path`` with an error matching
+    ``match`` (what the app's source must then work around)."""
+    from app.devices.realsense._loader import load_pyrealsense2
+
+    rs = load_pyrealsense2()
+    cfg = rs.config()
+    cfg.enable_device_from_file(str(path), repeat_playback=False)
+    with pytest.raises(RuntimeError, match=match):
+        cfg.resolve(rs.pipeline_wrapper(rs.pipeline()))

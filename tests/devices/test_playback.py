@@ -9,8 +9,8 @@ import pytest
 from app.devices import DeviceDisconnected, FrameSource
 from app.devices.realsense.record import export_rig_recording
 from app.devices.realsense.source import RealSenseSource, RecordingEnded
-from rs_rig import (N12, N_FRAMES, T_COLOR_DEPTH, expected_frames, make_rig, rig12,  # noqa: F401 (fixtures)
-                    rig_depth_only, rig_recording, rig_recording_01mm, surface_residual_mm)
+from rs_rig import (N12, N_FRAMES, T_COLOR_DEPTH, assert_librealsense_refuses, expected_frames,  # noqa: F401
+                    make_rig, rig12, rig_depth_only, rig_recording, rig_recording_01mm, surface_residual_mm)
 
 
 def test_playback_yields_the_rigs_depth_colour_and_frame_numbers(rig_recording):
@@ -194,14 +194,7 @@ def test_a_recording_damaged_in_the_middle_plays_on_and_says_what_was_lost(rig12
     shutil.copyfile(src_path, path)
     size = path.stat().st_size
     _zero(path, size // 2, size // 2 + 60000)
-    # librealsense itself refuses the file
-    from app.devices.realsense._loader import load_pyrealsense2
-
-    rs = load_pyrealsense2()
-    cfg = rs.config()
-    cfg.enable_device_from_file(str(path), repeat_playback=False)
-    with pytest.raises(RuntimeError, match="malformed"):
-        cfg.resolve(rs.pipeline_wrapper(rs.pipeline()))
+    assert_librealsense_refuses(path, "malformed")
     src = RealSenseSource(bag=path, real_time=False)
     repaired = src.played_path
     assert repaired != path

@@ -12,7 +12,8 @@ import pytest
 
 from app.devices.realsense.source import RealSenseSource, RecordingEnded
 from app.rigs.open import open_rig
-from rs_rig import Sink, hand_calibration, real_bag, without_index, write_rosbag1_frames  # noqa: F401
+from rs_rig import (Sink, assert_librealsense_refuses, hand_calibration, real_bag, without_index,  # noqa: F401
+                    write_rosbag1_frames)
 
 SERIAL = "728612070259"
 # the walls, chosen on the false-colour depth (x range, y range in depth pixels): the left
@@ -201,14 +202,8 @@ def test_a_damaged_copy_of_the_real_recording_plays_on(bag6, tmp_path):
 def test_an_unindexed_copy_of_the_real_recording_plays_whole(bag6, tmp_path):
     """As a recorder stopped before closing the file leaves it: librealsense refuses it
     ("Bag unindexed"); the source says so and plays every frame."""
-    from app.devices.realsense._loader import load_pyrealsense2
-
     path = without_index(bag6, tmp_path / "unindexed.bag")
-    rs = load_pyrealsense2()
-    cfg = rs.config()
-    cfg.enable_device_from_file(str(path), repeat_playback=False)
-    with pytest.raises(RuntimeError, match="Bag unindexed"):
-        cfg.resolve(rs.pipeline_wrapper(rs.pipeline()))
+    assert_librealsense_refuses(path, "Bag unindexed")
     src = RealSenseSource(bag=path, real_time=False)
     notes, got = src.take_notices(), []
     try:
