@@ -7,16 +7,18 @@ surface behind). It holds a model of the static workspace (what the surface is e
 to be, per depth pixel, learned from the first frames and followed slowly) and marks a
 depth pixel as an intrusion when
 
-* its depth is nearer than the model by more than ``min_mm + k_sigma * sigma(Z)``, where
-  sigma(Z) = Z^2 * subpixel / (fx * baseline) is Intel's RMS depth error formula for the
-  D435 (50 mm baseline, 0.08 px subpixel by default; times 2.5 for the projector's light
-  in the IR), or
+* its depth is nearer than the model by more than ``min_mm + k_sigma * sigma(Z)`` (8 mm +
+  3 sigma), where sigma(Z) = Z^2 * subpixel / (fx * baseline) is Intel's RMS depth error
+  formula for the D435 (50 mm baseline, 0.08 px subpixel by default; times 2.5 for the
+  projector's light in the IR), after a 3 x 3 opening (isolated pixels: dropouts, flying
+  pixels), or nearer by more than ``grow_min_mm + grow_k_sigma * sigma`` (4 mm + 1.5 sigma)
+  and connected to such a pixel (hysteresis: the low edges of a hand on the table), or
 * it was valid on the surface (valid in >= 90 % of the frames) and is missing now, inside
-  the projector's light (black hair, a dark sleeve: no depth). Where the intruder is along
-  that ray is unknown, so every point of the ray from ``z_near_mm`` to the surface is
-  taken as the intruder.
+  the projector's light, in a hole of at least ``miss_area_mm2`` on the surface (black
+  hair, a dark sleeve; the D435's own dropouts come in blobs up to ~1000 mm^2 on real
+  frames, tests/live/test_safety.py). Where the intruder is along that ray is unknown, so
+  every point of the ray from ``z_near_mm`` to the surface is taken as the intruder.
 
-Isolated pixels (random dropouts, flying pixels) are removed by a morphological opening.
 The intruding 3-D points go through the calibration into the projector (depth ->
 colour -> projector and the projector's lens), onto a grid of ``cell`` x ``cell``
 projector pixels. The mask shown must cover where the intruder will be while it is on
@@ -28,12 +30,16 @@ is swept along the velocity over 1.3 x the horizon and dilated by the margin
 motion; an intrusion without a velocity yet (the frame it enters) is dilated by
 ``v_max_mps`` x the horizon in every direction.
 
-Settle: an intrusion whose depth does not move (no more than ``move_mm``) for
-``settle_s`` joins the surface model (a box put down). A component of the intrusion in
-which pixels moved is reset as a whole (a hand that shifts a little never settles), and
-one with any pixel higher than ``person_height_mm`` above the model, or any missing
-depth, never settles. Farther than the model (an object taken away) updates the model at
-once (it only makes the detector stricter).
+Settle: an intrusion that stays still for ``settle_s`` joins the surface model (a box put
+down). Still: the running mean of each pixel's depth (weight ``STILL_ALPHA`` a frame) stays
+within ``move_mm`` plus 3 x its noise, and the connected intrusion's centroid on the
+surface moves less than ``drift_mm`` from where it was when its clock started. A component
+in which pixels moved or whose centroid slid is reset as a whole (a hand that shifts a
+little never settles; edge noise does not move a centroid), a pixel that joins a component
+takes its clock, and one with more than 1 % (at least 3) of its inner pixels (the seeds
+less their outline, where flying pixels live) higher than ``person_height_mm`` above the
+model, or any missing depth, never settles. Farther than the model (an object taken away) updates
+the model at once (it only makes the detector stricter).
 
 :class:`SafetyGate` is what a pipeline holds: the detector, the policy (``mask``: cut the
 intruder; ``dim``: cut it and dim the rest to ``dim_level``; ``blank``: everything black
@@ -59,6 +65,8 @@ import cv2
 import numpy as np
 
 POLICIES = ("mask", "dim", "blank", "off")
+#: the still test's running mean of the depth: weight of each new frame
+STILL_ALPHA = 0.5
 #: the D435's stereo baseline (mm) and subpixel accuracy (px) of Intel's RMS error formula
 D435_BASELINE_MM = 50.0
 D435_SUBPIXEL = 0.08
@@ -83,8 +91,12 @@ class SafetyConfig:
     settle_s: float = 3.0
     person_height_mm: float = 120.0     # higher above the surface than this: never settles
     move_mm: float = 6.0
-    min_mm: float = 12.0
-    k_sigma: float = 6.0
+    drift_mm: float = 2.0               # an intrusion whose centroid slides more than this is not still
+    min_mm: float = 8.0
+    k_sigma: float = 3.0
+    grow_min_mm: float = 4.0            # hysteresis: pixels nearer than this + grow_k_sigma x sigma
+    grow_k_sigma: float = 1.5           # join an intrusion they touch (its low edges: a resting hand)
+    miss_area_mm2: float = 1500.0       # a hole in the depth smaller than this is a dropout, not a person
     bright_factor: float = 2.5          # the projector's light in the IR raises the depth noise
     subpixel: float = D435_SUBPIXEL
     baseline_mm: float = D435_BASELINE_MM
@@ -169,6 +181,8 @@ class IntrusionDetector:
         self.lit = None
         self._still_ref = None
         self._still_since = None
+        self._z_avg = None
+        self._c_ref = None
         self._prev_int = None
         self._prev_centroid = None
         self._prev_t = None
@@ -181,8 +195,11 @@ class IntrusionDetector:
         return self.ref is not None
 
     def _thr(self, ref):
-        sigma = depth_rms_mm(ref, self.fx, self.cfg.baseline_mm, self.cfg.subpixel) * np.float32(self.cfg.bright_factor)
-        return np.float32(self.cfg.min_mm) + np.float32(self.cfg.k_sigma) * sigma
+        """(the seed threshold, the growth threshold) per depth pixel (mm)."""
+        cfg = self.cfg
+        sigma = depth_rms_mm(ref, self.fx, cfg.baseline_mm, cfg.subpixel) * np.float32(cfg.bright_factor)
+        return (np.float32(cfg.min_mm) + np.float32(cfg.k_sigma) * sigma,
+                np.float32(cfg.grow_min_mm) + np.float32(cfg.grow_k_sigma) * sigma)
 
     def _to_proj_cells(self, P: np.ndarray):
         """Grid cells (row, col) and Z of depth-frame points ``P`` (N, 3) in the projector."""
@@ -239,16 +256,27 @@ class IntrusionDetector:
             self.lit = self._learn_lit()
             self._still_ref = self.ref.copy()
             self._still_since = np.full(self.shape, t_s, np.float32)
+            self._z_avg = self.ref.copy()
+            self._prev_int = np.zeros(self.shape, bool)
+            self._c_ref = np.full((2,) + self.shape, np.nan, np.float32)
             self._learn = []
-        ref, thr = self.ref, self.thr
+        ref, (thr, thr_grow) = self.ref, self.thr
         has_ref = ref > 0
         near = valid & has_ref & (z < ref - thr)
         missing = ~valid & (self.valid_frac >= 0.9) & self.lit
         k3 = np.ones((3, 3), np.uint8)
         near_u8 = cv2.morphologyEx(near.view(np.uint8), cv2.MORPH_OPEN, k3)
-        miss_u8 = cv2.morphologyEx(missing.view(np.uint8), cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
+        miss_u8 = cv2.morphologyEx(missing.view(np.uint8), cv2.MORPH_OPEN, k3)
         near = near_u8.view(bool)
         missing = miss_u8.view(bool)
+        seed = near
+        if near.any():
+            near = self._grow(near, valid & has_ref & (z < ref - thr_grow))
+        if missing.any():
+            # a hole is a person if it is large, or if it touches what is nearer (a dark sleeve
+            # on a seen arm, the projector's light washing out the depth on a hand)
+            touching = self._grow(near, missing) & missing if near.any() else False
+            missing = self._large_holes(missing) | touching
         intr = near | missing
         # the model follows the static workspace: slowly where it agrees, at once where it is farther
         calm = valid & ~intr
@@ -259,8 +287,14 @@ class IntrusionDetector:
         if changed:
             ref[farther] = z[farther]
         self.valid_frac += np.float32(0.02) * (valid.astype(np.float32) - self.valid_frac) * ~intr
+        # the still test looks at a short running mean of the depth (noise / 3), restarted
+        # where a pixel becomes an intrusion
+        np.copyto(self._z_avg, self._z_avg + np.float32(STILL_ALPHA) * (z - self._z_avg), where=valid)
+        new = intr & ~self._prev_int
+        np.copyto(self._z_avg, z, where=new)
+        self._prev_int = intr
         if intr.any():
-            changed |= self._settle(z, near, missing, intr, t_s)
+            changed |= self._settle(z, seed, near, missing, intr, new, t_s)
         else:
             self._still_since.fill(t_s)
             np.copyto(self._still_ref, ref)
@@ -269,19 +303,74 @@ class IntrusionDetector:
         self.intrusion_px = int(np.count_nonzero(intr))
         return self._project(z, near, missing, intr, t_s)
 
-    def _settle(self, z, near, missing, intr, t_s) -> bool:
+    def _large_holes(self, missing: np.ndarray) -> np.ndarray:
+        """The connected parts of ``missing`` whose area on the surface (mm^2, from the
+        model's depth) is at least ``miss_area_mm2``: a D435 drops depth in blobs up to
+        ~30 mm across on a textured table (docs/safety.md), a dark head is ~150 mm."""
+        n, labels = cv2.connectedComponents(missing.view(np.uint8), connectivity=8)
+        px_mm = self.ref * np.float32(self.k / self.fx)
+        area = np.bincount(labels.ravel(), weights=(px_mm * px_mm).ravel(), minlength=n)
+        keep = area >= self.cfg.miss_area_mm2
+        keep[0] = False
+        return keep[labels]
+
+    @staticmethod
+    def _grow(seed: np.ndarray, weak: np.ndarray) -> np.ndarray:
+        """Hysteresis: the connected parts of ``weak | seed`` that hold a seed pixel."""
+        both = (weak | seed).view(np.uint8)
+        n, labels = cv2.connectedComponents(both, connectivity=8)
+        keep = np.zeros(n, bool)
+        keep[labels[seed]] = True
+        keep[0] = False
+        return keep[labels]
+
+    def _settle(self, z, seed, near, missing, intr, new, t_s) -> bool:
+        """The still test (module docstring) on the seed pixels (``seed``: the grown edges
+        are noise-bound, under bright light a third of them flicker); True if the model changed."""
         cfg = self.cfg
-        moved = intr & ~(np.abs(z - self._still_ref) <= cfg.move_mm)
-        np.copyto(self._still_ref, z, where=moved)
+        # moved: the running mean left the still reference by more than move_mm plus its noise
+        sigma = depth_rms_mm(self.ref, self.fx, cfg.baseline_mm, cfg.subpixel) * np.float32(cfg.bright_factor)
+        lim = np.float32(cfg.move_mm) + np.float32(3.0 * np.sqrt(STILL_ALPHA / (2.0 - STILL_ALPHA))) * sigma
+        zs = self._z_avg
+        # (inside the seeds: their outline is where flying pixels and edge noise live)
+        inner = cv2.erode(seed.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
+        moved = inner & ~(np.abs(zs - self._still_ref) <= lim)
+        np.copyto(self._still_ref, zs, where=moved)
         n, labels = cv2.connectedComponents(intr.view(np.uint8), connectivity=8)
         lab = labels.ravel()
         size = np.bincount(lab, minlength=n)
         n_moved = np.bincount(lab, weights=moved.ravel(), minlength=n)
-        tall = np.bincount(lab, weights=(near & (self.ref - z > cfg.person_height_mm)).ravel(), minlength=n)
+        tall = np.bincount(lab, weights=(inner & (self.ref - z > cfg.person_height_mm)).ravel(), minlength=n)
         n_miss = np.bincount(lab, weights=missing.ravel(), minlength=n)
-        reset = (n_moved > np.maximum(3, 0.005 * size)) | (tall > 0) | (n_miss > 0)
+        # slid: the component's centroid on the surface (mm) left the one it had when its clock
+        # started by more than drift_mm (a resting hand's drift; stable under edge flicker)
+        n_seed = np.bincount(labels[seed], minlength=n)
+        xy = self.rays[seed][:, :2] * z[seed][:, None]
+        li = labels[seed]
+        cx = np.bincount(li, weights=xy[:, 0], minlength=n) / np.maximum(n_seed, 1)
+        cy = np.bincount(li, weights=xy[:, 1], minlength=n) / np.maximum(n_seed, 1)
+        ref_x, ref_y = self._c_ref[0][seed], self._c_ref[1][seed]
+        has = np.isfinite(ref_x)
+        n_has = np.bincount(li, weights=has, minlength=n)
+        rx = np.bincount(li[has], weights=ref_x[has], minlength=n) / np.maximum(n_has, 1)
+        ry = np.bincount(li[has], weights=ref_y[has], minlength=n) / np.maximum(n_has, 1)
+        slid = (n_has < 0.5 * n_seed) | (np.hypot(cx - rx, cy - ry) > cfg.drift_mm)
+        reset = (n_moved > np.maximum(3, 0.005 * n_seed)) | (tall > np.maximum(2, 0.01 * n_seed)) | (n_miss > 0) | slid
         reset[0] = True
         self._still_since[reset[labels]] = t_s
+        # the centroid a component had when its clock started, on its pixels (none elsewhere)
+        self._c_ref[:, ~intr] = np.nan
+        r_px = reset[labels] & intr
+        self._c_ref[0][r_px] = cx[labels[r_px]]
+        self._c_ref[1][r_px] = cy[labels[r_px]]
+        # a pixel that just joined a component takes the component's clock
+        if new.any():
+            youngest = np.full(n, -np.inf, np.float32)
+            np.maximum.at(youngest, labels[intr], self._still_since[intr])
+            self._still_since[new] = youngest[labels[new]]
+            nr = new & ~r_px
+            self._c_ref[0][nr] = rx[labels[nr]]
+            self._c_ref[1][nr] = ry[labels[nr]]
         settled = near & (t_s - self._still_since >= cfg.settle_s)
         if not settled.any():
             return False

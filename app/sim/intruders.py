@@ -276,19 +276,31 @@ def head_leaning(dark: bool = False, speed_mps: float = 0.5, z_mm: float = 280.0
                     color_bgr=(0.03, 0.03, 0.04) if dark else (0.45, 0.55, 0.75))
 
 
+def _resting_z(surface, x, y, radii) -> float:
+    """The centre height of an ellipsoid with semi-axes ``radii`` lying on the surface at
+    (x, y): its lowest point on the highest surface point under it (never inside)."""
+    ax, ay, az = radii
+    t = np.linspace(0.0, 2 * np.pi, 16, endpoint=False)
+    top = max([_height(surface, x, y)] + [_height(surface, x + f * ax * np.cos(a), y + f * ay * np.sin(a))
+                                           for f in (0.5, 0.9) for a in t])
+    return top + az
+
+
 def hand_resting(surface, speed_mps: float = 0.5, drift_mm: float = 4.0) -> Intruder:
-    """A hand (semi-axes 90 x 45 x 16 mm) slid in from the +x side onto the surface at
-    ``speed_mps``, then resting there: still but for a slow drift of ``drift_mm`` (a hand
-    at rest shifts by a few mm over seconds; one truly still for the settle time would
-    join the surface, see docs/safety.md)."""
+    """A hand (semi-axes 90 x 45 x 16 mm: 32 mm thick) slid in from the +x side along the
+    surface at ``speed_mps``, lying on it (never inside it: on a wavy surface it rides the
+    crests), then resting there: still but for a slow drift of ``drift_mm`` (a hand at rest
+    shifts by a few mm over seconds; one truly still for the settle time would join the
+    surface, see docs/safety.md)."""
     v = 1000.0 * speed_mps
     x0, x_stop, y = 420.0, 60.0, -30.0
-    z_rest = _height(surface, x_stop, y) + 14.0
+    radii = (90.0, 45.0, 16.0)
+    z_rest = _resting_z(surface, x_stop, y, radii)
 
     def shapes(t):
         x = max(x0 - v * t, x_stop) + drift_mm * np.sin(2 * np.pi * 0.4 * t)
-        z = _height(surface, x, y) + 14.0 if x > x_stop + drift_mm else z_rest
-        return [Ellipsoid((x, y, z), (90.0, 45.0, 16.0))]
+        z = _resting_z(surface, x, y, radii) if x > x_stop + drift_mm else z_rest
+        return [Ellipsoid((x, y, z), radii)]
 
     return Intruder("hand_resting", shapes)
 

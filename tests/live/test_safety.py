@@ -176,3 +176,132 @@ def test_remote_safety_blanks_unknown_or_late_frames_and_sends_the_policy():
     with pytest.raises(ValueError):
         rs.set_policy("sometimes")
     assert sent == ["dim"]
+
+
+def _hand_profile(shape, peak_mm):
+    """A flat hand's height above the surface (an ellipsoid cap: ``peak_mm`` at the centre,
+    0 at its outline), centred in a depth frame of ``shape``."""
+    h, w = shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    r2 = ((xx - w / 2) / (w / 16)) ** 2 + ((yy - h / 2) / (h / 16)) ** 2
+    return xx, yy, np.where(r2 < 1, peak_mm * np.sqrt(np.clip(1 - r2, 0, 1)), 0.0)
+
+
+def test_a_flat_hand_lying_on_the_surface_is_cut_to_its_edges(scene):
+    """32 mm thick (the rig's resting hand) at scale 0.5, where the seed threshold is
+    8 mm + 3 x 2.5 x sigma ~ 22-28 mm: its low edges join through the hysteresis threshold
+    and the margin covers the rest. (The rule before, 12 mm + 6 x 2.5 x sigma ~ 40 mm, saw
+    nothing of it.)"""
+    rig, cal, roi, frames = scene
+    det = IntrusionDetector(cal, roi)
+    for i in range(3):
+        det.update(frames[i], i / 30.0)
+    xx, yy, hgt = _hand_profile(frames[0].shape, 32.0)
+    hand = hgt > 0
+    for i in (3, 4):
+        d = frames[i].copy()
+        d[hand] -= hgt[hand]
+        mask = det.update(d, i / 30.0)
+    from app.warp.geometry import pixel_rays, project
+    P = pixel_rays(cal.depth, xx[hand].astype(float), yy[hand].astype(float)) * d[hand][:, None]
+    T = cal.T_proj_color @ cal.T_color_depth
+    u, v = project(cal.projector, P @ T[:3, :3].T + T[:3, 3])
+    c = det.cell
+    inside = (u >= 0) & (u < cal.projector.size[0]) & (v >= 0) & (v < cal.projector.size[1])
+    assert inside.sum() > 1000
+    assert mask[(v[inside] // c).astype(int), (u[inside] // c).astype(int)].all()
+    assert mask.mean() < 0.25                      # the hand and its margin, not the frame
+
+
+def _real_d435(shared_data, name):
+    import cv2
+
+    d = shared_data / "depth-d435-cleargrasp"
+    raw = cv2.imread(str(d / "derived_png_mm" / f"{name}-transparent-depth-img_mm.png"), cv2.IMREAD_UNCHANGED)
+    avg = cv2.imread(str(d / "derived_png_mm" / f"{name}-opaque-depth-img_mm.png"), cv2.IMREAD_UNCHANGED)
+    objects = cv2.imread(str(d / f"{name}-mask.png"), cv2.IMREAD_GRAYSCALE) > 0
+    objects = cv2.dilate(objects.astype(np.uint8), np.ones((41, 41), np.uint8)) > 0
+    return raw.astype(np.float32), avg.astype(np.float32), objects
+
+
+@pytest.mark.parametrize("name", ["000000080", "000000123"])
+def test_real_d435_noise_and_dropouts_are_not_intrusions(shared_data, name):
+    """Real D435 frames (ClearGrasp, SOURCE.md): learned on the 8-frame average, shown one
+    raw frame of the same table. Outside the objects that differ (dilated), nothing is an
+    intrusion: the raw frame's noise (2.3-2.5 mm RMS, spatially correlated) and its dropouts
+    (1.8 % / 7.5 % of the pixels, in blobs up to ~1000 mm^2) are the sensor's, not a person.
+    The rule of the last version (holes after a 5 x 5 opening) took 0.70 % / 3.04 % of them
+    as intruders. A dark head's hole (a 150 mm disc with no depth) still is one."""
+    from types import SimpleNamespace
+
+    import app.live.safety as safety
+    from calibration.models import CameraModel
+
+    raw, avg, objects = _real_d435(shared_data, name)
+    K = np.array([[921.0, 0, 642], [0, 921.0, 359], [0, 0, 1]])     # camera_intrinsics.yaml
+    cam = CameraModel(K=K, dist=np.zeros(5), size=(1280, 720))
+    cal = SimpleNamespace(depth=cam, projector=cam, T_proj_color=np.eye(4), T_color_depth=np.eye(4))
+    seen = {}
+    project = safety.IntrusionDetector._project
+
+    def spy(self, z, near, missing, intr, t_s):
+        seen["near"], seen["missing"] = near.copy(), missing.copy()
+        return project(self, z, near, missing, intr, t_s)
+
+    det = IntrusionDetector(cal, (0, 0, 1280, 720))
+    det._project = spy.__get__(det)
+    det.update(avg, 0.0)
+    det.update(raw, 1 / 30.0)
+    k = det.k
+    table = (avg[::k, ::k] > 0) & ~objects[::k, ::k]
+    assert table.sum() > 150_000
+    assert np.count_nonzero(seen["near"] & table) == 0
+    assert np.count_nonzero(seen["missing"] & table) == 0
+    # a dark head (150 mm across at the table's depth) in the same frame: no depth there
+    head = raw.copy()
+    yy, xx = np.mgrid[0:720, 0:1280]
+    z0 = float(np.median(avg[avg > 0]))
+    r_px = 75.0 * 921.0 / z0
+    disc = (xx - 640) ** 2 + (yy - 360) ** 2 < r_px ** 2
+    head[disc] = 0
+    det.update(head, 2 / 30.0)
+    hit = seen["missing"][disc[::k, ::k] & (avg[::k, ::k] > 0)]
+    assert hit.mean() > 0.95
+
+
+def test_a_box_left_still_joins_the_surface_a_drifting_hand_does_not(scene):
+    """Settle (settle_s 3 s): a 60 mm box left still is surface 3 s later (the still test
+    ignores the noise of its edges); a flat hand lying there but drifting by +-4 mm at
+    0.4 Hz (a hand at rest) stays masked for 6 s."""
+    rig, cal, roi, frames = scene
+    cfg = SafetyConfig()
+    h, w = frames[0].shape
+    fps = 30.0
+
+    def run(make, n):
+        det = IntrusionDetector(cal, roi, cfg)
+        for i in range(2):
+            det.update(frames[i], i / fps)
+        shares = []
+        for i in range(2, n):
+            shares.append(det.update(make(frames[i % len(frames)].copy(), i / fps), i / fps).mean())
+        return shares
+
+    def box(d, t):
+        d[h // 2 - 20:h // 2 + 20, w // 2 - 30:w // 2 + 30] -= 60.0
+        return d
+
+    yy, xx = np.mgrid[0:h, 0:w]
+
+    def hand(d, t):
+        x = w / 2 + 4.0 * (cal.depth.K[0, 0] / 500.0) * np.sin(2 * np.pi * 0.4 * t)   # +-4 mm at 0.5 m
+        r2 = ((xx - x) / (w / 16)) ** 2 + ((yy - h / 2) / (h / 16)) ** 2
+        # lying on the surface: steep sides 16 mm high, 32 mm at the top
+        d -= np.where(r2 < 1, 16.0 + 16.0 * np.sqrt(np.clip(1 - r2, 0, 1)), 0.0).astype(np.float32)
+        return d
+
+    b = run(box, int(fps * 3.5))
+    assert min(b[:int(fps * 2.9)]) > 0.02         # masked until it has been still for 3 s
+    assert max(b[int(fps * 3.1):]) == 0.0         # then surface
+    hnd = run(hand, int(fps * 6.0))
+    assert min(hnd[2:]) > 0.02                     # never joins
