@@ -250,6 +250,19 @@ def add_realism_arguments(p) -> None:
                         "projector, placement (docs/virtual-rig.md, Rig description files)")
 
 
+def add_albedo_argument(p) -> None:
+    """``--albedo NAME|FILE.png`` (and ``--albedo-width MM``) of a command that takes the
+    virtual rig: the surface's texture (app/sim/albedo.py); an unknown name or an unreadable
+    file is refused in one line."""
+    from app.sim.albedo import ALBEDO_NAMES, DEFAULT_IMAGE_WIDTH_MM
+
+    p.add_argument("--albedo", type=nonempty, default=None, metavar="NAME|FILE.png",
+                   help=f"the surface's texture: {', '.join(ALBEDO_NAMES)}, or an image laid on it "
+                        "(default: the surface's own)")
+    p.add_argument("--albedo-width", type=finite_float(1.0, 1e5), default=DEFAULT_IMAGE_WIDTH_MM, metavar="MM",
+                   help=f"width an --albedo image spans, centred (default {DEFAULT_IMAGE_WIDTH_MM:g} mm)")
+
+
 def add_safety_arguments(p) -> None:
     """``--safety-stale-ms`` of a command that projects live (``serve``, the GUI): the
     fail-closed limit (app/live/safety.py, docs/safety.md)."""

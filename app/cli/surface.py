@@ -9,8 +9,9 @@ import math
 import sys
 from pathlib import Path
 
-from app.cli.common import (add_realism_arguments, check_out_dir, check_out_file, fail, finite_float, int_in,
-                            nonempty, positive_int, print_result, rig_scale, seed_int, spacing_mm)
+from app.cli.common import (add_albedo_argument, add_realism_arguments, check_out_dir, check_out_file, fail,
+                            finite_float, int_in, nonempty, positive_int, print_result, rig_scale, seed_int,
+                            spacing_mm)
 
 COMMANDS = ("evaluate", "bench", "demo")
 
@@ -35,6 +36,10 @@ def register(sub) -> None:
     e.add_argument("--plot", type=Path, default=None, metavar="PNG", help="write the paper's Fig. 7 plot here")
     e.add_argument("--overwrite", action="store_true", help="replace an existing plot file")
     e.add_argument("--json", action="store_true", help="print one JSON object (default: a readable summary)")
+    e.add_argument("--photometric", action="store_true",
+                   help="measure the photometric compensation instead: grey uniformity and chart colour error, "
+                        "without and with it (docs/photometric.md)")
+    add_albedo_argument(e)
     add_realism_arguments(e)
 
     b = sub.add_parser("bench", help="time the live path (refine + warp map + remap)")
@@ -99,8 +104,14 @@ def cmd_evaluate(args) -> int:
         return fail("--points must be at least 1")
     try:
         surface = load_surface(args.surface, args.spacing)
+        if args.albedo is not None:
+            from app.sim.albedo import with_albedo
+
+            surface = with_albedo(surface, args.albedo, args.albedo_width)
     except ValueError as exc:
         return fail(str(exc))
+    if args.photometric and (args.plot is not None or args.view or args.method != "geometric"):
+        return fail("--photometric takes none of --plot, --view, --method paper")
     if args.truth_calibration:
         from app.sim import make_rig
 
@@ -129,6 +140,8 @@ def cmd_evaluate(args) -> int:
             check_writable([args.plot], args.overwrite)
         except (ValueError, FileExistsError) as exc:
             return fail(str(exc))
+    if args.photometric:
+        return _evaluate_photometric(args, cal, surface)
     try:
         cfg = _rig_config(args, cal)
         res = evaluate(cal, surface, method=args.method, points=args.points, seed=args.seed, config=cfg, view=view,
@@ -145,6 +158,24 @@ def cmd_evaluate(args) -> int:
         atomic_write_png(args.plot, fig7_plot(res.targets_mm, res.landed_mm, res.size_mm, title=title, exaggerate=k))
         s["plot"] = str(args.plot)
         s["plot_error_exaggeration"] = k
+    if args.json:
+        print(json.dumps(s))
+    else:
+        for line in summary_lines(s):
+            print(line)
+    return 0
+
+
+def _evaluate_photometric(args, cal, surface) -> int:
+    from app.accuracy.photometric import evaluate_photometric, summary_lines
+    from app.photometric.model import PhotometricError
+
+    try:
+        cfg = _rig_config(args, cal)
+        s = evaluate_photometric(cal, surface, config=cfg, seed=args.seed,
+                                 progress=lambda m: print(m + " ...", file=sys.stderr))
+    except (ValueError, RuntimeError, PhotometricError) as exc:
+        return fail(str(exc))
     if args.json:
         print(json.dumps(s))
     else:

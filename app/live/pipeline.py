@@ -82,7 +82,8 @@ from app.live.watchdog import (PROCESSING, FaultLog, Watchdog, backoff_s, check_
                                show_black, source_ended)
 from app.warp import ContentGrid, Orthographic, make_warper, pick_step
 
-STAGES = ("refine_ms", "intersect_ms", "upsample_ms", "render_ms", "remap_ms", "safety_ms", "show_ms", "total_ms")
+STAGES = ("refine_ms", "intersect_ms", "upsample_ms", "render_ms", "remap_ms", "photometric_ms", "safety_ms", "show_ms",
+          "total_ms")
 #: the largest projection area side (mm) and content grid (pixels) a pipeline takes
 MAX_AREA_MM = 20000.0
 MAX_GRID_PX = 64_000_000
@@ -129,13 +130,16 @@ class LivePipeline:
             pipeline tells its parent through it).
         safety: the :class:`~app.live.safety.SafetyConfig` (None: the defaults: masking on,
             black 100 ms after the last fresh depth frame); ``self.safety`` is its gate.
+        compensator: the photometric compensation of the projector frame
+            (:class:`app.photometric.model.Compensator`; None: none), applied after the
+            remap while ``self.photometric`` is True (the default).
     """
 
     def __init__(self, source, projector, cal, content, area=None, refiner=None, method: str = "geometric",
                  view=None, px_per_mm: float = 5.0, step: int | None = None, on_disconnect: str = "freeze",
                  freeze_surface: bool = False, window: int = 120, crop_depth: bool = True,
                  pipelined: bool = True, stall_s: float | None = 0.75, show_stall_s: float | None = 1.0,
-                 on_fault=None, safety=None) -> None:
+                 on_fault=None, safety=None, compensator=None) -> None:
         from app.surface.area import ProjectionArea
 
         if on_disconnect not in ("freeze", "blank"):
@@ -214,6 +218,18 @@ class LivePipeline:
             raise TypeError(f"safety must be an app.live.safety.SafetyConfig, got {type(safety).__name__}")
         self.safety = SafetyGate(cal, self.depth_roi, safety)
         self._safety_watch = None
+        #: the photometric compensation (:class:`app.photometric.model.Compensator`, None: none)
+        #: and whether it is applied (on by default where there is one; the GUI and API toggle it)
+        self.compensator = compensator
+        self.photometric = True
+        #: calibration health (:class:`app.health.monitor.HealthMonitor`, see :meth:`attach_health`)
+        self.health = None
+
+    def attach_health(self, monitor) -> None:
+        """Hand every shown frame (references: its frame set, content image, coarse map and
+        refined surface points) to ``monitor.offer`` (None: detach). The monitor checks them
+        on its own thread; nothing is copied or computed on the live path."""
+        self.health = monitor
 
     # --- content ---------------------------------------------------------------------------
     @property
@@ -364,9 +380,16 @@ class LivePipeline:
             t1 = time.perf_counter()
             stage = "warp"
             # drawn into the spare buffer: the image shown last stays whole if this one fails
-            out = self.warper.apply(content, dst=self._spare, warp=warp, threads=threads)
+            # photometric compensation (app/photometric): its table on the content (once per
+            # content), the pre-warp, then its per-pixel correction of the frame
+            comp = self.compensator if self.photometric else None
+            src = content if comp is None else comp.prepare(content)
+            out = self.warper.apply(src, dst=self._spare, warp=warp, threads=threads)
             t2 = time.perf_counter()
             self.shown_coarse = (warp if warp is not None else self.warper.current_warp()).coarse
+            if comp is not None:
+                comp.apply(out, (warp if warp is not None else self.warper.current_warp()).crop)
+                t["photometric_ms"] = 1000.0 * (time.perf_counter() - t2)
             # safety: the intruders cut (policy), or black when the depth is stale or missing
             ts = time.perf_counter()
             # (the age limit holds while running threaded; step() leaves the timing to its caller)
