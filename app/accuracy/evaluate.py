@@ -149,7 +149,8 @@ def error_summary(targets_mm: np.ndarray, landed_mm: np.ndarray, size_mm: tuple[
 
 def evaluate(cal, surface, method: str = "geometric", points: int = 40, seed: int = 0, config=None,
              refine_frames: int = 8, aspect: float | None = None, view=None, px_per_mm: float = 5.0,
-             refine_mode: str = "default", capture_view: bool = False, progress=None, area=None) -> EvalResult:
+             refine_mode: str = "default", capture_view: bool = False, progress=None, area=None,
+             predict: bool = True) -> EvalResult:
     """Run the evaluation (see the module docstring).
 
     Args:
@@ -158,6 +159,9 @@ def evaluate(cal, surface, method: str = "geometric", points: int = 40, seed: in
         config: the rig's :class:`app.sim.RigConfig` (default: full resolution, ``seed``).
         area: a projection area already detected on this rig with ``cal`` (default: the
             area step runs here).
+        predict: add the predicted landing error (:mod:`app.accuracy.uncertainty`):
+            ``predicted_rmse_mm``, ``within_95_fraction`` and per target ``targets``
+            (``target_mm``, ``landed_mm``, ``error_mm``, ``predicted_sigma_mm``).
     """
     from app.sim import make_rig
     from app.surface.area import DEFAULT_ASPECT, detect_projection_area
@@ -206,8 +210,10 @@ def evaluate(cal, surface, method: str = "geometric", points: int = 40, seed: in
         landed[found] = Pp[:, :2] if view is None else view.to_plane(Pp)
         dist[found] = np.linalg.norm(Pw - rig.config.T_world_proj[:3, 3], axis=1)
     W, H = area.size_mm
+    pred = _predict(cal, area, targets, surface_mm) if predict else None
     summary = {
         **error_summary(targets, landed, area.size_mm, dist),
+        **(_prediction_summary(targets, landed, pred) if predict else {}),
         "method": method,
         "view": "orthographic" if view is None else {"perspective_eye_mm": list(view.eye_mm)},
         "surface": rig.surface.name,
@@ -222,6 +228,48 @@ def evaluate(cal, surface, method: str = "geometric", points: int = 40, seed: in
     }
     return EvalResult(summary=summary, targets_mm=targets, landed_mm=landed, size_mm=area.size_mm,
                       warped=warped, color_view=color_view)
+
+
+def _predict(cal, area, targets: np.ndarray, surface_mm: np.ndarray):
+    """The predicted landing errors at the targets, over the surface the warp used (None when
+    the calibration cannot give one)."""
+    from app.accuracy.uncertainty import UncertaintyPredictor
+
+    try:
+        pred = UncertaintyPredictor(cal, area)
+    except ValueError:
+        return None
+    return pred, pred.predict(targets, surface_mm)
+
+
+def _prediction_summary(targets: np.ndarray, landed: np.ndarray, pred) -> dict:
+    """``predicted_rmse_mm``, the share of the found dots within the predicted 95 % bound
+    (``K95_2D`` sigma), the prediction's notes and ``targets``: per target ``target_mm``,
+    ``landed_mm`` (None when not found), ``error_mm`` and ``predicted_sigma_mm`` (one sigma per
+    axis of the 2-D error; see :class:`app.accuracy.uncertainty.Prediction`)."""
+    from app.accuracy.uncertainty import K95_2D
+
+    err = np.linalg.norm(np.asarray(landed) - np.asarray(targets), axis=1)
+    if pred is None:
+        sig = np.full(len(targets), np.nan)
+        out = {"predicted_rmse_mm": None, "within_95_fraction": None, "prediction_notes": ["no prediction"]}
+    else:
+        predictor, p = pred
+        sig = p.sigma_mm
+        ok = np.isfinite(err) & np.isfinite(sig)
+        rmse = p.predicted_rmse_mm()
+        out = {"predicted_rmse_mm": None if rmse is None else round(rmse, 4),
+               "within_95_fraction": round(float(np.mean(err[ok] <= K95_2D * sig[ok])), 4) if ok.any() else None,
+               "prediction_notes": list(predictor.notes)}
+
+    def r(v):
+        return None if not np.isfinite(v) else round(float(v), 4)
+
+    out["targets"] = [{"target_mm": [r(t[0]), r(t[1])],
+                       "landed_mm": None if not np.all(np.isfinite(l)) else [r(l[0]), r(l[1])],
+                       "error_mm": r(e), "predicted_sigma_mm": r(s)}
+                      for t, l, e, s in zip(targets, landed, err, sig)]
+    return out
 
 
 # --- the paper's Fig. 7 ------------------------------------------------------------------------
@@ -344,6 +392,13 @@ def summary_lines(s: dict) -> list[str]:
     if s.get("error_pct_of_distance") is not None:
         lines.append(("error_pct_of_distance", f"{s['error_pct_of_distance']:.3f} % (RMSE of the mean projector "
                                                "distance)"))
+    if "predicted_rmse_mm" in s:
+        lines.append(("predicted_rmse_mm", mm(s["predicted_rmse_mm"]) + " (calibration covariance, depth noise, "
+                                                                       "refinement: docs/uncertainty.md)"))
+        if s.get("within_95_fraction") is not None:
+            lines.append(("within_95_fraction", f"{100 * s['within_95_fraction']:.0f} % of the dots within their "
+                                                "predicted 95 % bound (2.45 sigma)"))
+        lines.extend(("prediction_note", n) for n in s.get("prediction_notes") or ())
     lines.append(("correction_area_mm", f"{W:.1f} x {H:.1f} mm"))
     if s.get("plot"):
         lines.append(("plot", s["plot"]))

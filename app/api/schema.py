@@ -211,12 +211,50 @@ STATUS = {
         "faults": {"type": "array", "items": {"type": "string"}},
         "safety": {"$ref": "#/components/schemas/SafetyState"},
         "api_version": {"type": "string"},
+        "health": {"$ref": "#/components/schemas/HealthState"},
+    },
+}
+
+HEALTH_STATE = {
+    "type": "object", "title": "HealthState",
+    "description": "the calibration health while live (docs/health.md): how far the content now lands from where "
+                   "the calibration puts it, from what the camera sees",
+    "required": ["state"],
+    "properties": {
+        "state": {"enum": ["off", "learning", "ok", "bumped", "reregistering"]},
+        "bumped": {"type": "boolean"},
+        "shift_mm": {"type": ["number", "null"], "description": "shift since Live started (or the last "
+                                                                  "re-registration), mm on the surface"},
+        "offset_mm": {"type": ["number", "null"]},
+        "shift_xy_mm": {"type": ["array", "null"], "items": _num},
+        "threshold_mm": {"type": "number"},
+        "checks": {"type": "integer"}, "skipped": {"type": "integer"}, "alarms": {"type": "integer"},
+        "flagged_at_s": {"type": ["number", "null"]}, "check_ms": {"type": ["number", "null"]},
+        "skip_reason": {"type": ["string", "null"]}, "rate_hz": {"type": "number"},
+    },
+}
+
+UNCERTAINTY = {
+    "type": "object", "title": "Uncertainty",
+    "description": "the predicted 1-sigma landing error (mm, per axis of the 2-D error) over the correction area "
+                   "(docs/uncertainty.md): sigma_mm[i][j] at (x_mm[j], y_mm[i]), rows from the top (y decreasing), "
+                   "null where the depth has no surface; 95 % of landings within bound_95_factor x sigma",
+    "required": ["spacing_mm", "size_mm", "x_mm", "y_mm", "sigma_mm", "predicted_rmse_mm"],
+    "properties": {
+        "spacing_mm": {"type": "number"}, "size_mm": {"type": "array", "items": _num},
+        "x_mm": {"type": "array", "items": _num}, "y_mm": {"type": "array", "items": _num},
+        "sigma_mm": {"type": "array", "items": {"type": "array", "items": {"type": ["number", "null"]}}},
+        "sigma_calibration_mm": {"type": "array", "items": {"type": "array", "items": {"type": ["number", "null"]}}},
+        "sigma_depth_mm": {"type": "array", "items": {"type": "array", "items": {"type": ["number", "null"]}}},
+        "predicted_rmse_mm": {"type": ["number", "null"]}, "max_sigma_mm": {"type": ["number", "null"]},
+        "bound_95_factor": {"type": "number"}, "notes": {"type": "array", "items": {"type": "string"}},
     },
 }
 
 SCHEMAS = {"Symbol": SYMBOL, "Scene": SCENE, "Projector": PROJECTOR, "Image": IMAGE, "Heartbeat": HEARTBEAT,
            "RobotFrame": ROBOT_FRAME, "Marks": MARKS, "Registration": REGISTRATION, "Error": ERROR, "Ack": ACK,
-           "Status": STATUS, "Safety": SAFETY, "SafetyState": SAFETY_STATE}
+           "Status": STATUS, "Safety": SAFETY, "SafetyState": SAFETY_STATE, "HealthState": HEALTH_STATE,
+           "Uncertainty": UNCERTAINTY}
 
 
 def _ref(name):
@@ -265,6 +303,12 @@ def openapi() -> dict:
         f"{PREFIX}/status": {"get": op("status: calibration, device, correction area, fps, latency, faults",
                                        ok={"200": {"description": "status", **_json(_ref("Status"))}},
                                        errors=read_err)},
+        f"{PREFIX}/uncertainty": {"get": op(
+            "the predicted landing error over the correction area, a coarse grid (docs/uncertainty.md)",
+            ok={"200": {"description": "the map", **_json(_ref("Uncertainty"))}}, errors=read_err + ("409",),
+            params=(client, {"name": "spacing_mm", "in": "query", "required": False,
+                             "description": "grid spacing, mm (5 to 100, default 20)",
+                             "schema": {"type": "number", "minimum": 5, "maximum": 100}}))},
         f"{PREFIX}/symbols": {"get": op("all symbols by id", errors=read_err, ok={"200": {
             "description": "the scene", **_json(_ref("Scene"))}})},
         f"{PREFIX}/symbols/{{symbol_id}}": {
@@ -283,6 +327,12 @@ def openapi() -> dict:
         f"{PREFIX}/image": {"put": op("show an image in the correction area", "Image"),
                             "delete": op("remove the image", errors=read_err)},
         f"{PREFIX}/heartbeat": {"post": op("heartbeat (and its timeout) for this client", "Heartbeat")},
+        f"{PREFIX}/reregister": {"post": op(
+            "quick re-registration after a bump: Live pauses a few seconds, the projector's pose is re-estimated "
+            "from a Gray code on the surface and saved with the calibration (docs/health.md)",
+            ok={"200": {"description": "re-registered", **_json({"type": "object", "properties": {
+                "ok": {"type": "boolean"}, "report": {"type": "object"},
+                "health": _ref("HealthState")}})}}, errors=("400", "401", "403", "409", "429"))},
         f"{PREFIX}/robot-frame": {
             "get": op("the registered T_plane_robot (null when none)", errors=read_err,
                       ok={"200": {"description": "the robot frame",
@@ -302,7 +352,8 @@ def openapi() -> dict:
         "openapi": "3.1.0",
         "info": {"title": "Omnisurface robot API", "version": API_VERSION,
                  "description": "Robots place symbols in workspace coordinates (mm, plane frame by default); "
-                                "see docs/robot-api.md. Events (status, fault, symbol_expired, client_lost, scene) "
+                                "see docs/robot-api.md. Events (status, fault, symbol_expired, client_lost, scene, "
+                                "health) "
                                 f"stream as JSON text messages on the WebSocket GET {PREFIX}/events (same auth), "
                                 "which OpenAPI does not describe."},
         "paths": paths,

@@ -228,6 +228,17 @@ class ProjectionTarget:
         return {"state": s["state"], "masked_pct": float(s["masked_pct"]), "blank_ms": float(s["blank_ms"]),
                 "policy": s["policy"]}
 
+    def health(self) -> dict:
+        """The calibration health (docs/health.md): the live pipeline's
+        :class:`~app.health.monitor.HealthMonitor` status, ``{"state": "off"}`` without one."""
+        mon = getattr(self.pipeline, "health", None)
+        return mon.status() if mon is not None else {"state": "off", "bumped": False, "shift_mm": None}
+
+    #: the quick re-registration (docs/health.md): a callable ``(on_progress) -> report dict``
+    #: that stops Live, runs :func:`app.health.reregister.run_quick_reregister`, saves and
+    #: restarts Live (set by whoever owns the pipeline's life cycle: ``serve``, the GUI); None: not offered
+    reregister = None
+
     def set_safety_policy(self, policy: str) -> None:
         """``mask``, ``dim`` or ``blank`` (``off`` never: only the operator turns masking off,
         in the app or on the command line): ``ValueError`` for another; ``RuntimeError`` when
@@ -264,6 +275,23 @@ class ProjectionTarget:
             if self._bump_fault:
                 out.append(self._bump_fault)
         return out
+
+    #: the predicted landing error map (docs/uncertainty.md): a callable ``(cal, area,
+    #: surface_samples, spacing_mm) -> dict`` (:class:`app.accuracy.uncertainty.LiveUncertainty`,
+    #: set by whoever builds the service: ``serve``, the GUI); None: ``GET /uncertainty`` is not offered
+    uncertainty_map = None
+
+    def uncertainty(self, spacing_mm: float = 20.0) -> dict | None:
+        """The predicted 1-sigma landing error over the correction area on a grid of
+        ``spacing_mm``, over the live warp's surface; None while no live projection runs.
+        ``RuntimeError`` when not offered."""
+        fn = self.uncertainty_map
+        if fn is None:
+            raise RuntimeError("the uncertainty map is not offered by this service")
+        p = self.pipeline
+        if p is None or getattr(p, "cal", None) is None or getattr(p, "area", None) is None:
+            return None
+        return fn(p.cal, p.area, _surface_samples(p), float(spacing_mm))
 
     def surface_point(self, xy) -> np.ndarray:
         """The surface point (plane frame, mm) under plane (x, y): the median height of
@@ -351,6 +379,8 @@ class ApiService:
         self._blink_key = ()
         self._last_status = None
         self._last_safety = None
+        self._last_health = None
+        self._rereg_busy = False
         self.requests = 0
         self.refused = 0
         self.render_ms: list[float] = []
@@ -371,6 +401,7 @@ class ApiService:
         P = PREFIX
         r.add_get(f"{P}/openapi.json", self.h_openapi)
         r.add_get(f"{P}/status", self.h_status)
+        r.add_get(f"{P}/uncertainty", self.h_uncertainty)
         r.add_get(f"{P}/symbols", self.h_symbols)
         r.add_get(f"{P}/symbols/{{symbol_id}}", self.h_symbol_get)
         r.add_put(f"{P}/symbols/{{symbol_id}}", self.h_symbol_put)
@@ -379,6 +410,7 @@ class ApiService:
         r.add_delete(f"{P}/scene", self.h_scene_delete)
         r.add_put(f"{P}/projector", self.h_projector)
         r.add_put(f"{P}/safety", self.h_safety)
+        r.add_post(f"{P}/reregister", self.h_reregister)
         r.add_put(f"{P}/image", self.h_image_put)
         r.add_delete(f"{P}/image", self.h_image_delete)
         r.add_post(f"{P}/heartbeat", self.h_heartbeat)
@@ -577,10 +609,31 @@ class ApiService:
             "shown_version": self.target.shown_version, "shown_since_frame": self.target.shown_since_frame,
             "robot_frame": self.scene.T_plane_robot is not None, "faults": self.target.faults(),
             "safety": self.target.safety(), "api_version": API_VERSION,
+            "health": self.target.health(),
         }
 
     async def h_status(self, request):
         return web.json_response(self.status())
+
+    async def h_uncertainty(self, request):
+        """The predicted landing error map (docs/uncertainty.md); ``?spacing_mm=`` 5 to 100 (20)."""
+        raw = request.query.get("spacing_mm", "20")
+        try:
+            spacing = float(raw)
+        except ValueError:
+            spacing = float("nan")
+        if not 5.0 <= spacing <= 100.0:
+            raise RequestError(f"spacing_mm must be a number from 5 to 100, got {raw[:40]!r}", where="spacing_mm")
+        await self._require_live()
+        loop = asyncio.get_running_loop()
+        try:
+            out = await loop.run_in_executor(None, self.target.uncertainty, spacing)
+        except (ValueError, RuntimeError) as exc:  # not offered, or a calibration without a depth model
+            raise RequestError(f"no uncertainty map: {exc}", status=409) from None
+        if out is None:
+            raise RequestError("no live projection: calibrate (with a projection area) and start live first",
+                               status=409)
+        return web.json_response(out)
 
     async def h_symbols(self, request):
         return web.json_response({"symbols": self.scene.specs()})
@@ -629,6 +682,26 @@ class ApiService:
             raise RequestError(str(exc), status=409) from None
         await self._safety_events()
         return self._ack(self.scene.version, self.target.frames(), safety=self.target.safety())
+
+    async def h_reregister(self, request):
+        """The quick re-registration (docs/health.md): Live pauses for its few seconds."""
+        run = getattr(self.target, "reregister", None)
+        if run is None:
+            raise RequestError("quick re-registration is not offered here (no live projection this service "
+                               "can pause)", status=409)
+        if self._rereg_busy:
+            raise RequestError("a quick re-registration is already running", status=409)
+        self._rereg_busy = True
+        loop = asyncio.get_running_loop()
+        try:
+            await self._emit({"type": "health", "health": {**self.target.health(), "state": "reregistering"}})
+            report = await loop.run_in_executor(None, run, None)
+        except (RuntimeError, ValueError, OSError) as exc:
+            raise RequestError(f"quick re-registration failed: {exc}", status=409) from None
+        finally:
+            self._rereg_busy = False
+        await self._health_events()
+        return web.json_response({"ok": True, "report": report, "health": self.target.health()})
 
     async def h_image_put(self, request):
         body = await self._body(request, "Image")
@@ -767,6 +840,7 @@ class ApiService:
                 for ev in events:                    # after the projector stopped showing them
                     await self._emit(ev)
                 await self._safety_events()          # every tick: a person in the light is news at once
+                await self._health_events()
                 if now - last_status >= 0.5:
                     last_status = now
                     await self._status_events()
@@ -782,6 +856,13 @@ class ApiService:
         if key != self._last_safety:
             self._last_safety = key
             await self._emit({"type": "safety", "safety": st})
+
+    async def _health_events(self) -> None:
+        """A ``health`` event when the calibration health's state changes (ok / bumped / ...)."""
+        st = self.target.health()
+        if st.get("state") != self._last_health:
+            self._last_health = st.get("state")
+            await self._emit({"type": "health", "health": st})
 
     async def _status_events(self) -> None:
         faults = self.target.faults()

@@ -138,9 +138,16 @@ def run(args) -> int:
     finally:
         rig.source.close()
     cal.set_projection_area(area)
+    from app.accuracy.uncertainty import uncertainty_report
+
+    try:                       # the predicted landing error over the new area (docs/uncertainty.md)
+        cal.reports["uncertainty"] = uncertainty_report(cal, area)
+    except ValueError:
+        cal.reports.pop("uncertainty", None)
     # atomic; the input's other fields (cal.extra) kept; beside it or in the temp folder if that fails
     out, why = save_with_fallback(lambda path: save_calibration(cal, path), args.out)
     s = area_summary(area)
+    s["predicted_rmse_mm"] = (cal.reports.get("uncertainty") or {}).get("predicted_rmse_mm")
     if s["warning"]:
         _say(f"warning: {s['warning']}")
     if args.json:
@@ -148,5 +155,7 @@ def run(args) -> int:
         return fail(why) if why else 0
     for line in summary_lines(s):
         print(line)
+    if s["predicted_rmse_mm"] is not None:
+        print(f"  predicted landing error {s['predicted_rmse_mm']:.2f} mm RMS (docs/uncertainty.md)")
     print(f"wrote {out}")
     return fail(why) if why else 0

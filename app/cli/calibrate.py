@@ -238,6 +238,9 @@ def cmd_procam(args) -> int:
 
     cal = Calibration.for_procam(pc, board=str(spec), poses=poses, camera_report=cam_report,
                                  device=device_record("images", args.captures.name), app_version=__version__)
+    from calibration.covariance import attach_covariance
+
+    attach_covariance(cal)                    # the parameters' covariance, an optional field of the file
     written, why = save_with_fallback(lambda path: save_calibration(cal, path), args.out)
     out = _procam_json(cal, pc)
     out["out"] = str(written)
@@ -293,6 +296,16 @@ def cmd_sim_calibrate(args) -> int:
         return fail(str(exc))
     errors = compare_to_truth(cal, rig)
     cal.reports["vs_truth"] = errors
+    from calibration.covariance import attach_covariance
+
+    attach_covariance(cal)                    # the parameters' covariance, an optional field of the file
+    if cal.projection_area is not None:       # the predicted landing error over the area (docs/uncertainty.md)
+        from app.accuracy.uncertainty import uncertainty_report
+
+        try:
+            cal.reports["uncertainty"] = uncertainty_report(cal, ProjectionArea.from_calibration(cal))
+        except ValueError:
+            pass
     written, why = save_with_fallback(lambda path: save_calibration(cal, path), args.out)
     pr = cal.reports["procam"]
     out = {"camera": _camera_json(cal.camera, cal.reports["camera"]["rms_px"]),
@@ -302,6 +315,7 @@ def cmd_sim_calibrate(args) -> int:
            "surface": surface.name, "out": str(written)}
     area = None if cal.projection_area is None else area_summary(ProjectionArea.from_calibration(cal))
     out["area"] = area
+    out["predicted_rmse_mm"] = (cal.reports.get("uncertainty") or {}).get("predicted_rmse_mm")
     if area is not None and area["warning"]:
         print(f"omnisurface sim calibrate: warning: {area['warning']}", file=sys.stderr)
     if args.json:
@@ -321,6 +335,8 @@ def cmd_sim_calibrate(args) -> int:
             f"--sim-scale {args.scale:g} --out FILE.json adds it")
     for line in summary_lines(area) if area is not None else [hint]:
         print(f"  {line}")
+    if out["predicted_rmse_mm"] is not None:
+        print(f"  predicted landing error {out['predicted_rmse_mm']:.2f} mm RMS over the area (docs/uncertainty.md)")
     print(f"wrote {written}")
     return fail(why) if why else 0
 

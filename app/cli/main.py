@@ -28,7 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", title="commands",
                                 description="omnisurface COMMAND --help tells more")
 
-    sim = sub.add_parser("sim", help="the virtual rig: render, bench, calibrate")
+    sim = sub.add_parser("sim", help="the virtual rig: render, bench, calibrate, bump")
     sim_sub = sim.add_subparsers(dest="sim_command", metavar="COMMAND", title="commands")
     r = sim_sub.add_parser("render", help="render one colour + depth frame with ground truth")
     _add_surface_args(r)
@@ -53,6 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     from app.cli import calibrate as cli_calibrate
     cli_calibrate.register(sub, sim_sub)
+    from app.cli import bump as cli_bump
+    cli_bump.register(sim_sub)
     from app.cli import devices as cli_devices
     cli_devices.register(sub)
     from app.cli import surface as cli_surface
@@ -185,6 +187,9 @@ def _run(argv: list[str] | None) -> int:
         return cmd_sim_render(args)
     if args.command == "sim" and args.sim_command == "bench":
         return cmd_sim_bench(args)
+    if args.command == "sim" and args.sim_command == "bump":
+        from app.cli import bump as cli_bump
+        return cli_bump.dispatch(args)
     if args.command == "calibrate" or (args.command == "sim" and args.sim_command == "calibrate"):
         from app.cli import calibrate as cli_calibrate
         return cli_calibrate.dispatch(args)

@@ -166,6 +166,27 @@ def stop_preview(preview) -> None:
             print(f"omnisurface serve: warning: {preview.path}: {preview.error}", file=sys.stderr, flush=True)
 
 
+def _reregister(target, calib_path, on_progress=None) -> dict:
+    """POST /reregister (docs/health.md): stop Live, re-estimate the projector's pose from a
+    Gray code on the surface, save it into the calibration file (atomically, a backup kept),
+    and start Live again with it (the old calibration again where it fails)."""
+    from app.health.monitor import HealthMonitor
+    from app.health.reregister import reregister_live
+    from app.live.pipeline import LivePipeline
+
+    old = target.pipeline
+    try:
+        new_cal, report = reregister_live(old, calib_path, on_progress)
+    except Exception:
+        old.start()
+        raise
+    new = LivePipeline(old.source, old.projector, new_cal, old.content, safety=old.safety.config)
+    new.attach_health(HealthMonitor.for_pipeline(new))
+    target.pipeline = new
+    new.start()
+    return report
+
+
 def run(args) -> int:
     from app.api.service import ApiService, ProjectionTarget, gated_output
     from app.content import SymbolScene
@@ -234,6 +255,13 @@ def run(args) -> int:
     if ident is not None:
         device.update(ident.to_json())
     target = ProjectionTarget(pipeline, gate, device=device, calib_path=args.calib)
+    from app.accuracy.uncertainty import LiveUncertainty
+
+    target.uncertainty_map = LiveUncertainty()          # GET /uncertainty (docs/uncertainty.md)
+    from app.health.monitor import HealthMonitor
+
+    pipeline.attach_health(HealthMonitor.for_pipeline(pipeline))    # the bump watch (docs/health.md)
+    target.reregister = lambda on_progress=None: _reregister(target, args.calib, on_progress)
     if warning:
         target.extra_faults.append(f"calibration: {warning}")
     service = ApiService(target, token=token, rate_per_s=rate, burst=burst, allow_origins=origins)
@@ -252,7 +280,7 @@ def run(args) -> int:
     signal.signal(signal.SIGTERM, lambda *a: done.set())
     done.wait(args.seconds)
     service.stop()
-    pipeline.stop()
+    target.pipeline.stop()          # (a re-registration replaces the pipeline)
     stop_preview(preview)
     rig.source.close()
     print("omnisurface serve: stopped", flush=True)

@@ -413,6 +413,9 @@ class LivePipeline:
             raise
         self._spare, self._out = self._out, out
         self._last_shown_t = time.monotonic()
+        if self.health is not None:     # references only (app/health/monitor.py checks on its thread)
+            self.health.offer(self.shown_frameset, content, self.shown_coarse,
+                              getattr(self.warper, "coarse_plane", None))
         for k in ("render", "warp", "show", "stuck"):
             self._faults.clear(k)
         # a new warp's fixed-point maps are made inside apply, strip by strip with the remap
@@ -520,10 +523,14 @@ class LivePipeline:
             from app.live.safety import SafetyWatch
 
             self._safety_watch = SafetyWatch(self.safety, self.projector).start()
+        if self.health is not None:
+            self.health.start()             # its own low-rate thread (app/health/monitor.py)
 
     def stop(self, timeout_s: float = 5.0) -> None:
         self._stop.set()
         self._started_at = None
+        if self.health is not None:
+            self.health.stop()
         if self._watchdog is not None:
             self._watchdog.stop()
             self._watchdog = None

@@ -113,6 +113,27 @@ class VirtualRig:
         self.intruders = list(intruders or [])
         self._intruder_t0 = self._frame
 
+    # --- the referee's knock (app/bench/bump.py) ------------------------------------------
+    def bump_projector(self, T_delta: np.ndarray) -> None:
+        """Move the projector by ``T_delta`` (4x4 rigid, in the projector's own frame:
+        ``T_world_proj`` becomes ``T_world_proj @ T_delta``), as a knock would, from the
+        next frame rendered on. The referee's handle: code under test sees the move only
+        through the frames."""
+        T = np.asarray(T_delta, dtype=np.float64)
+        self.config = replace(self.config, T_world_proj=self.config.T_world_proj @ T)
+        # every cache that depends on where the projector is
+        self._proj_rays = None
+        self._proj_surface_t = None
+        self._color_center_t = None
+        self._color_base_geom = None
+        self._color_geom = None
+        self._depth_geom = None
+
+    def skip_frames(self, n: int) -> None:
+        """Let ``n`` frame times pass without rendering them (a bench that needs only some
+        frames keeps the rig's clock, and so its projector lag, in simulated time)."""
+        self._frame += max(0, int(n))
+
     def intruder_time(self, frame: int | None = None) -> float:
         """Seconds of the intruders' script at ``frame`` (default: the frame rendered next)."""
         return ((self._frame if frame is None else frame) - self._intruder_t0) / float(self.config.fps)

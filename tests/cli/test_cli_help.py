@@ -114,4 +114,4 @@ def test_unknown_subcommand_is_one_line(capsys):
     assert main(["sim", "rendr"]) == 2
     err = capsys.readouterr().err.strip()
     assert err == ("omnisurface: error: unknown command 'rendr' of omnisurface sim "
-                   "(choose from render, bench, calibrate)")
+                   "(choose from render, bench, calibrate, bump)")
