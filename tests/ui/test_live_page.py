@@ -441,3 +441,29 @@ def test_a_camera_fault_is_shown_on_the_live_page_and_clears_when_frames_come_ag
     n = page.frames_shown
     qtbot.waitUntil(lambda: page.frames_shown >= n + 10, timeout=20000)
     assert "FAULT" not in page.stats.text() and page.stats.styleSheet() == ""
+
+
+def test_predicted_error_map_is_drawn_over_the_correction_area(qtbot, win):
+    """Live > Predicted error: the map (app.accuracy.uncertainty) computed off the GUI thread,
+    drawn over the correction area in mm (its extent the area's), its range in the note, the
+    colour scale from dark (0) to yellow at the largest sigma."""
+    import pyqtgraph as pg
+
+    page = win.live_page
+    assert page.predict_button.isEnabled()
+    page.predict_button.click()
+    qtbot.waitUntil(lambda: page._predict_worker is None, timeout=60000)
+    text = page.verify_label.text()
+    assert text.startswith("Predicted error (1 sigma"), text
+    assert "no calibration covariance" in text      # the rig's exact calibration has none: said
+    items = [i for i in page.verify_item.items if isinstance(i, pg.ImageItem)]
+    assert len(items) == 1
+    W, H = area_of(page).size_mm
+    r = items[0].mapRectToParent(items[0].boundingRect())
+    assert r.width() == pytest.approx(W, rel=1e-3) and r.height() == pytest.approx(H, rel=1e-3)
+    lo, hi = (float(x) for x in text.split(" over the area")[0].split(", ")[-1].replace(" mm", "").split(" to "))
+    print("\n" + text)
+    assert 0.0 <= lo <= hi < 5.0 and hi > 0.0
+    img = items[0].image.reshape(-1, 3).astype(int)
+    top = img[np.argmax(img.sum(axis=1))]
+    assert top[0] > 200 and top[1] > 200 and top[2] < 80       # viridis' yellow at the largest sigma

@@ -66,7 +66,7 @@ from app.session import Event, Session, StepStatus
 from app.viz import DEPTH_RANGE_MM, depth_lut, fit_1to1
 from ui.controller import DeviceController
 from ui.pages.common import adopt_new_toplevels, retire, toplevel_ids
-from ui.workers import favour_gui_thread
+from ui.workers import Worker, favour_gui_thread
 
 #: the content picker's choices (in the combo's order)
 CONTENT_CHOICES = {"grid": "metric grid (50 mm)", "symbols": "symbols", "image": "image file ...",
@@ -138,6 +138,11 @@ class LivePage(QWidget):
         self.verify_button = QPushButton("Verify")
         self.verify_button.setToolTip("accuracy: project dots, find where they land (virtual rig: its ground truth; "
                                       "real hardware: the colour camera), RMSE / mean / max in mm")
+        self.predict_button = QPushButton("Predicted error")
+        self.predict_button.setToolTip("the predicted 1-sigma landing error (mm) over the correction area, from the "
+                                       "calibration's own uncertainty, the D435's depth noise and the incidence "
+                                       "angle (docs/uncertainty.md)")
+        self._predict_worker = None
         self.verify_camera = QCheckBox("with the camera")
         self.verify_camera.setToolTip("on the virtual rig: measure with its camera, as on real hardware "
                                       "(real hardware always does)")
@@ -250,7 +255,7 @@ class LivePage(QWidget):
 
         run = QHBoxLayout()
         for w in (self.start_button, self.stop_button, self.blank_button, QLabel("Method"), self.method, self.freeze,
-                  self.verify_button, self.verify_camera):
+                  self.verify_button, self.verify_camera, self.predict_button):
             run.addWidget(w)
         for w in (QLabel("Safety"), self.safety_combo, self.safety_label):
             run.addWidget(w)
@@ -296,6 +301,7 @@ class LivePage(QWidget):
         self.freeze.toggled.connect(self._freeze)
         self.method.currentTextChanged.connect(lambda _: self._update())
         self.verify_button.clicked.connect(lambda: self.verify())  # not verify(checked)
+        self.predict_button.clicked.connect(lambda: self.predict_error())
         self.content_combo.activated.connect(self._content_chosen)
         self.clear_button.clicked.connect(self.clear_symbols)
         self.undo_button.clicked.connect(self.undo)
@@ -367,6 +373,9 @@ class LivePage(QWidget):
         busy = self._verify_worker is not None
         self.start_button.setEnabled(not why and not running and not busy)
         self.verify_button.setEnabled(not why and not busy)
+        cal = self.session.calibration
+        self.predict_button.setEnabled(cal is not None and cal.projection_area is not None
+                                       and cal.projector is not None and self._predict_worker is None)
         self.stop_button.setEnabled(running)
         symbols = self._content_mode == "symbols"
         for w in (self.symbol_kind, self.symbol_size, self.symbol_rotation, self.symbol_colour, self.symbol_text,
@@ -966,7 +975,6 @@ class LivePage(QWidget):
             route = "camera" if rig is None or self.verify_camera.isChecked() else "truth"
         if route == "truth" and rig is None:
             raise ValueError("the ground-truth route needs the virtual rig")
-        from ui.workers import Worker
 
         view = self.view_model()
         method = self.method.currentText()
@@ -1024,6 +1032,54 @@ class LivePage(QWidget):
     def _verify_progress(self, fraction: float, msg: str) -> None:
         self.verify_label.setText(f"Verify: {msg} ...")
 
+    def predict_error(self):
+        """Compute the predicted landing-error map (app.accuracy.uncertainty) off the GUI
+        thread and draw it in the Verify plot (mm), its figures under it."""
+        cal = self.session.calibration
+        if cal is None or cal.projection_area is None or self._predict_worker is not None:
+            return None
+        from app.accuracy.uncertainty import uncertainty_map
+        from app.surface.area import ProjectionArea
+
+        area = ProjectionArea.from_json(cal.projection_area)
+        w = Worker(uncertainty_map, cal, area, spacing_mm=max(5.0, max(area.size_mm) / 60.0))
+        w.signals.returned.connect(self._predicted)
+        w.signals.errored.connect(lambda exc: self.verify_label.setText(f"Predicted error: failed: {exc}"))
+        w.signals.finished.connect(self._predict_done)
+        self._predict_worker = w
+        self.verify_label.setText("Predicted error: computing (the calibration's covariance) ...")
+        self._update()
+        return w.start()
+
+    def _predict_done(self) -> None:
+        retire(self._predict_worker)
+        self._predict_worker = None
+        self._update()
+
+    def _predicted(self, umap) -> None:
+        from app.accuracy.uncertainty import map_image
+
+        s = umap.sigma_mm
+        top = float(np.nanmax(s)) if np.isfinite(s).any() else 0.0
+        rmse = umap.predicted_rmse_mm
+        self.verify_label.setText(
+            "Predicted error (1 sigma per axis, mm): "
+            + (f"RMSE {rmse:.2f} mm, " if rmse is not None else "")
+            + f"{float(np.nanmin(s)):.2f} to {top:.2f} mm over the area (dark: 0, yellow: {top:.2f} mm); "
+            "from the calibration's covariance, the D435's depth noise and the incidence angle (docs/uncertainty.md)"
+            + "".join(f". Note: {n}" for n in umap.notes))
+        p = self.verify_item
+        p.clear()
+        img = map_image(umap, px_per_cell=1)[..., ::-1]          # RGB, rows from the top of the area
+        item = pg.ImageItem(np.ascontiguousarray(np.transpose(img[::-1], (1, 0, 2))))
+        W = float(umap.x_mm[-1] + umap.x_mm[0])
+        H = float(umap.y_mm[0] + umap.y_mm[-1])
+        item.setRect(0.0, 0.0, W, H)
+        p.addItem(item)
+        p.plot([0, W, W, 0, 0], [0, 0, H, H, 0], pen=pg.mkPen("#808080"))
+        p.setTitle("Predicted error (mm, 1 sigma)")
+        p.autoRange()
+
     def _verified(self, res) -> None:
         self.verify_result = res
         s = res.summary
@@ -1037,6 +1093,7 @@ class LivePage(QWidget):
             f"the area's diagonal)")
         p = self.verify_item
         p.clear()
+        p.setTitle("Verify (mm): o target, x landed")
         W, H = res.size_mm
         p.plot([0, W, W, 0, 0], [0, 0, H, H, 0], pen=pg.mkPen("#808080"))
         t, l = res.targets_mm, res.landed_mm
