@@ -28,3 +28,12 @@ def plane_calibration_half():
     from app.calibrate.simulated import simulate_calibration
 
     return simulate_calibration("plane", poses=8, camera_views=10, seed=0, scale=0.5)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    """The tests that use the ~25-40 s plane_calibration_half fixture run on one xdist worker
+    (``--dist loadgroup`` in pyproject.toml), so it is built once, not once per worker."""
+    for item in items:
+        if "plane_calibration_half" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.xdist_group("plane_calibration_half"))

@@ -302,7 +302,9 @@ def test_pipelined_run_shows_frames_in_order_and_follows_a_change_within_two_fra
     period = 0.06
     src = PacedSource(rig.camera, before, after, change_at=K, period_s=period)
     proj = RecordingProjector(rig.projector.size)
-    live = LivePipeline(src, proj, cal, GridContent(), area=area)
+    # (about order and following, not the fail-closed rule: under load a frame can be ready more
+    # than 100 ms after its depth frame, and the rule would show black instead, tests/live/test_safety.py)
+    live = LivePipeline(src, proj, cal, GridContent(), area=area, safety=SafetyConfig(blank_after_s=None))
     assert live.pipelined
     proj.live = live
     live.start()

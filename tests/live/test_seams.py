@@ -19,7 +19,10 @@ from app.live.seams import (BlankableOutput, Content, Pipeline, Refiner, Refiner
 #: public members a pipeline has beyond the seam (nobody outside tests and headless runs uses them
 #: on "a pipeline"): a new public member goes into the seam (and then both must have it) or here
 OWN = {
-    LivePipeline: {"dropped", "last_frame", "pipelined", "process", "step"},
+    # (attach_health, health: serve's bump watch; compensator, photometric: the photometric
+    # correction, headless only until the child process carries a model)
+    LivePipeline: {"attach_health", "compensator", "dropped", "health", "last_frame", "photometric", "pipelined",
+                   "process", "step"},
     ProcessPipeline: {"wait_ready"},
 }
 

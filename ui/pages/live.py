@@ -374,8 +374,9 @@ class LivePage(QWidget):
         self.start_button.setEnabled(not why and not running and not busy)
         self.verify_button.setEnabled(not why and not busy)
         cal = self.session.calibration
-        self.predict_button.setEnabled(cal is not None and cal.projection_area is not None
-                                       and cal.projector is not None and self._predict_worker is None)
+        self.predict_button.setEnabled(cal is not None and getattr(cal, "projection_area", None) is not None
+                                       and getattr(cal, "projector", None) is not None
+                                       and self._predict_worker is None)
         self.stop_button.setEnabled(running)
         symbols = self._content_mode == "symbols"
         for w in (self.symbol_kind, self.symbol_size, self.symbol_rotation, self.symbol_colour, self.symbol_text,
