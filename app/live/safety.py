@@ -355,7 +355,7 @@ class IntrusionDetector:
         rx = np.bincount(li[has], weights=ref_x[has], minlength=n) / np.maximum(n_has, 1)
         ry = np.bincount(li[has], weights=ref_y[has], minlength=n) / np.maximum(n_has, 1)
         slid = (n_has < 0.5 * n_seed) | (np.hypot(cx - rx, cy - ry) > cfg.drift_mm)
-        reset = (n_moved > np.maximum(3, 0.005 * n_seed)) | (tall > np.maximum(2, 0.01 * n_seed)) | (n_miss > 0) | slid
+        reset = (n_moved > np.maximum(3, 0.01 * n_seed)) | (tall > np.maximum(2, 0.01 * n_seed)) | (n_miss > 0) | slid
         reset[0] = True
         self._still_since[reset[labels]] = t_s
         # the centroid a component had when its clock started, on its pixels (none elsewhere)
