@@ -96,13 +96,18 @@ def test_health_monitor_thread_follows_the_threaded_pipeline(plane):
     import time
 
     rig, cal, area = plane
-    pipe = LivePipeline(rig.camera, rig.projector, cal, GridContent(), area=area)
+    from app.live.safety import SafetyConfig
+
+    # (the monitor's thread, not the fail-closed rule: under load that rule would show black
+    # instead of late frames, and the monitor is handed only what is shown)
+    pipe = LivePipeline(rig.camera, rig.projector, cal, GridContent(), area=area,
+                        safety=SafetyConfig(blank_after_s=None))
     mon = HealthMonitor.for_pipeline(pipe, rate_hz=5.0, settle_s=0.0)
     pipe.attach_health(mon)
     pipe.start()
     t0 = time.monotonic()
     try:
-        while mon.checks < 2 and time.monotonic() - t0 < 8.0:
+        while mon.checks < 2 and time.monotonic() - t0 < 20.0:   # (its low-priority thread waits under load)
             time.sleep(0.05)
         elapsed = time.monotonic() - t0
     finally:

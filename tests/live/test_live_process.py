@@ -3,7 +3,6 @@ pixel for pixel, those of the pipeline run here on the same frames; content, the
 first-shown report the robot API relies on, the camera going away, the child dying,
 and nothing left behind."""
 
-import glob
 import os
 import threading
 import time
@@ -159,10 +158,26 @@ def test_the_camera_going_away_blanks_or_freezes(setup):
         p.stop()
 
 
-def test_a_dead_child_is_reported_and_nothing_is_left_behind(setup):
-    before = set(glob.glob("/dev/shm/omnisurface-live-*"))
+def _made_files(monkeypatch):
+    """The frame-slot files this process's pipelines make (another xdist worker's are not ours)."""
+    import tempfile
+
+    made = []
+    real = tempfile.mkstemp
+
+    def spy(*a, **kw):
+        fd, path = real(*a, **kw)
+        made.append(path)
+        return fd, path
+
+    monkeypatch.setattr("app.live.process.tempfile.mkstemp", spy)
+    return made
+
+
+def test_a_dead_child_is_reported_and_nothing_is_left_behind(setup, monkeypatch):
+    made = _made_files(monkeypatch)
     p, out = run_child(setup, GridContent(spacing_mm=50.0), 1, on_disconnect="blank", restarts=0)
-    assert set(glob.glob("/dev/shm/omnisurface-live-*")) == before   # unlinked once both had it mapped
+    assert len(made) == 1 and not os.path.exists(made[0])   # unlinked once both had it mapped
     os.kill(p._proc.pid, 9)
     wait(lambda: not p.connected)
     assert "ended unexpectedly" in p.stats()["last_error"]
@@ -195,9 +210,9 @@ def test_a_child_that_fails_says_why(setup):
     p.stop()
 
 
-def test_a_start_that_fails_leaves_nothing_and_can_be_retried(setup):
+def test_a_start_that_fails_leaves_nothing_and_can_be_retried(setup, monkeypatch):
     rig, cal, fs = setup
-    before = set(glob.glob("/dev/shm/omnisurface-live-*"))
+    made = _made_files(monkeypatch)
 
     class Local(GridContent):      # cannot travel to the child
         pass
@@ -207,7 +222,7 @@ def test_a_start_that_fails_leaves_nothing_and_can_be_retried(setup):
     with pytest.raises(RuntimeError, match="could not start"):
         p.start()
     assert p._proc is None and p._conn is None
-    assert set(glob.glob("/dev/shm/omnisurface-live-*")) == before
+    assert len(made) == 1 and not os.path.exists(made[0])
     p._content = GridContent(spacing_mm=50.0)
     p.start()
     assert p.wait_ready(120)
