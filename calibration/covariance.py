@@ -129,6 +129,24 @@ def _proj_jac(obj, r, t, model: CameraModel, free_dist):
     return q.reshape(-1), Jpose, Jin
 
 
+def _stage_jacobian(views, model: CameraModel, free_dist, n_i: int, rows: int):
+    """One intrinsics stage (camera or projector) linearised at its solution: the Jacobian
+    of its ``rows`` stacked reprojections with respect to (the ``n_i`` intrinsics, then 6 pose
+    parameters per view), and the residuals (px)."""
+    J = np.zeros((rows, n_i + 6 * len(views)))
+    res = []
+    row = 0
+    for k, (o, im) in enumerate(views):
+        r, t = _pnp(o, im, model)
+        q, Jp, Ji = _proj_jac(o, r, t, model, free_dist)
+        m = len(q)
+        J[row:row + m, :n_i] = Ji
+        J[row:row + m, n_i + 6 * k:n_i + 6 * k + 6] = Jp
+        res.append(q - im.reshape(-1))
+        row += m
+    return J, np.concatenate(res)
+
+
 def _lsq_map(J: np.ndarray, rows: int) -> np.ndarray:
     """The first ``rows`` rows of (J^T J)^-1 J^T, by the normal equations with the columns
     scaled to unit norm (the parameters differ by orders of magnitude)."""
@@ -194,21 +212,9 @@ def procam_covariance(camera: CameraModel, projector: CameraModel, T_proj_color:
 
     # --- stage A: camera intrinsics + a pose per view, on the camera-only views and the pose camera corners
     views_a = cam_only + pose_cam
-    n_va = len(views_a)
     rows_a = sum(sizes_a) + n_c
     if not camera_fixed:
-        JA = np.zeros((rows_a, n_ci + 6 * n_va))
-        res_a = []
-        row = 0
-        for k, (o, im) in enumerate(views_a):
-            r, t = _pnp(o, im, camera)
-            q, Jp, Ji = _proj_jac(o, r, t, camera, cfree)
-            m = len(q)
-            JA[row:row + m, :n_ci] = Ji
-            JA[row:row + m, n_ci + 6 * k:n_ci + 6 * k + 6] = Jp
-            res_a.append(q - im.reshape(-1))
-            row += m
-        ra = np.concatenate(res_a)
+        JA, ra = _stage_jacobian(views_a, camera, cfree, n_ci, rows_a)
         dof_a = max(rows_a - JA.shape[1], 1)
         sigma_c = float(np.sqrt(ra @ ra / dof_a))
         MA = _lsq_map(JA, n_ci)                          # (n_ci, rows_a): the rows of z_A in order
@@ -221,18 +227,7 @@ def procam_covariance(camera: CameraModel, projector: CameraModel, T_proj_color:
         sigma_c = float(np.sqrt(res @ res / max(len(res) - 6 * len(pose_cam), 1)))
 
     # --- stage B: projector intrinsics + a pose per pose in the projector frame, on the projector corners
-    JB = np.zeros((n_c, n_pi + 6 * len(pose_prj)))
-    res_b = []
-    row = 0
-    for k, (o, im) in enumerate(pose_prj):
-        r, t = _pnp(o, im, projector)
-        q, Jp, Ji = _proj_jac(o, r, t, projector, pfree)
-        m = len(q)
-        JB[row:row + m, :n_pi] = Ji
-        JB[row:row + m, n_pi + 6 * k:n_pi + 6 * k + 6] = Jp
-        res_b.append(q - im.reshape(-1))
-        row += m
-    rb = np.concatenate(res_b)
+    JB, rb = _stage_jacobian(pose_prj, projector, pfree, n_pi, n_c)
     sigma_p = float(np.sqrt(rb @ rb / max(n_c - JB.shape[1], 1)))
     G_p = np.zeros((n_pi, n_z))
     G_p[:, off_prj:off_prj + n_c] = _lsq_map(JB, n_pi)

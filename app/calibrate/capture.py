@@ -88,6 +88,19 @@ def capture_sequence(source: FrameSource, projector: ProjectorOutput, images: li
     return frames
 
 
+def scaled(gen: Generator, upto: float):
+    """Drive the progress generator ``gen`` as a stage of a longer one: its progress is
+    yielded scaled into [0, ``upto``]; returns its value (``frames = yield from scaled(...)``)."""
+    try:
+        while True:
+            p = next(gen)
+            yield Progress(upto * p.fraction, p.message)
+    except StopIteration as stop:
+        return stop.value
+    finally:
+        gen.close()
+
+
 def run(gen: Generator, on_progress=None):
     """Drive a progress generator to its end and return its result."""
     while True:

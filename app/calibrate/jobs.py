@@ -57,7 +57,7 @@ def gray_code_job(source, out, spec: BoardSpec, name: str):
     :class:`~calibration.procam.ProcamPose`), ``dropped_px`` ((M, 2) camera px of
     the corners without projector coordinates) and ``depth_mm`` (the averaged depth
     with the projector dark, for :func:`procam_job`'s depth estimate)."""
-    from app.calibrate.capture import capture_sequence
+    from app.calibrate.capture import capture_sequence, scaled
     from app.calibrate.depth_estimate import capture_dark_depth
     from calibration.correspondences import pose_correspondences
     from calibration.detect import detect_board
@@ -70,13 +70,8 @@ def gray_code_job(source, out, spec: BoardSpec, name: str):
     capture_report: dict = {}
     gen = capture_sequence(source, out, seq, label=f"{name} pattern", lag=lag, report=capture_report)
     try:
-        while True:
-            p = next(gen)
-            yield Progress(0.9 * p.done / p.total, p.message)
-    except StopIteration as stop:
-        frames = stop.value
+        frames = yield from scaled(gen, 0.9)
     finally:
-        gen.close()
         w, h = size
         out.show(np.zeros((h, w), np.uint8))
     from app.calibrate.capture import MAX_MOTION_PX, board_motion_px

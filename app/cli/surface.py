@@ -158,7 +158,12 @@ def cmd_evaluate(args) -> int:
         atomic_write_png(args.plot, fig7_plot(res.targets_mm, res.landed_mm, res.size_mm, title=title, exaggerate=k))
         s["plot"] = str(args.plot)
         s["plot_error_exaggeration"] = k
-    if args.json:
+    return _print_summary(s, args.json, summary_lines)
+
+
+def _print_summary(s: dict, as_json: bool, summary_lines) -> int:
+    """One JSON object, or the readable summary lines of ``s``."""
+    if as_json:
         print(json.dumps(s))
     else:
         for line in summary_lines(s):
@@ -176,12 +181,7 @@ def _evaluate_photometric(args, cal, surface) -> int:
                                  progress=lambda m: print(m + " ...", file=sys.stderr))
     except (ValueError, RuntimeError, PhotometricError) as exc:
         return fail(str(exc))
-    if args.json:
-        print(json.dumps(s))
-    else:
-        for line in summary_lines(s):
-            print(line)
-    return 0
+    return _print_summary(s, args.json, summary_lines)
 
 
 def cmd_bench(args) -> int:

@@ -50,7 +50,7 @@ def quick_reregister(source, projector, cal, cancel: threading.Event | None = No
     """The procedure of the module docstring, as a generator of
     :class:`~app.system.progress.Progress`; returns ``(new_cal, report)``. The caller owns
     the devices meanwhile (stop Live first: the projector shows the patterns)."""
-    from app.calibrate.capture import capture_sequence
+    from app.calibrate.capture import capture_sequence, scaled
     from app.calibrate.depth_estimate import capture_dark_depth
     from app.devices.sync import projector_lag
     from calibration.graycode import GrayCodeLayout, decode, patterns
@@ -66,14 +66,7 @@ def quick_reregister(source, projector, cal, cancel: threading.Event | None = No
     lag = projector_lag(reads, projector)
     seq = patterns(size)
     gen = capture_sequence(reads, projector, seq, label="re-registration pattern", lag=lag, cancel=cancel)
-    try:
-        while True:
-            p = next(gen)
-            yield Progress(0.8 * p.done / p.total, p.message)
-    except StopIteration as stop:
-        frames = stop.value
-    finally:
-        gen.close()
+    frames = yield from scaled(gen, 0.8)
     yield Progress(0.82, "depth with the projector dark")
     depth_raw = capture_dark_depth(reads, projector, frames=depth_frames, settle_frames=lag.settle_frames + 1)
     capture_s = time.perf_counter() - t0

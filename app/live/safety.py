@@ -178,6 +178,7 @@ class IntrusionDetector:
         self.ref: np.ndarray | None = None
         self.valid_frac = None
         self.thr = None
+        self._sigma = None
         self.lit = None
         self._still_ref = None
         self._still_since = None
@@ -198,6 +199,7 @@ class IntrusionDetector:
         """(the seed threshold, the growth threshold) per depth pixel (mm)."""
         cfg = self.cfg
         sigma = depth_rms_mm(ref, self.fx, cfg.baseline_mm, cfg.subpixel) * np.float32(cfg.bright_factor)
+        self._sigma = sigma                        # (the still test's noise, kept with the thresholds)
         return (np.float32(cfg.min_mm) + np.float32(cfg.k_sigma) * sigma,
                 np.float32(cfg.grow_min_mm) + np.float32(cfg.grow_k_sigma) * sigma)
 
@@ -329,8 +331,7 @@ class IntrusionDetector:
         are noise-bound, under bright light a third of them flicker); True if the model changed."""
         cfg = self.cfg
         # moved: the running mean left the still reference by more than move_mm plus its noise
-        sigma = depth_rms_mm(self.ref, self.fx, cfg.baseline_mm, cfg.subpixel) * np.float32(cfg.bright_factor)
-        lim = np.float32(cfg.move_mm) + np.float32(3.0 * np.sqrt(STILL_ALPHA / (2.0 - STILL_ALPHA))) * sigma
+        lim = np.float32(cfg.move_mm) + np.float32(3.0 * np.sqrt(STILL_ALPHA / (2.0 - STILL_ALPHA))) * self._sigma
         zs = self._z_avg
         # (inside the seeds: their outline is where flying pixels and edge noise live)
         inner = cv2.erode(seed.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
