@@ -24,7 +24,12 @@ from app.content.dots import DOTS_SPACING_MM, DotsGrid
 
 @pytest.fixture(params=["plane"])
 def win(request, make_live_window):
-    return make_live_window(request.param)
+    w = make_live_window(request.param)
+    # these tests are about the views, not the fail-closed rule (its own test below sets it):
+    # under the suite's load a frame can reach the window more than 100 ms after its depth
+    # frame, and a black frame then stands where the picture under test should be
+    w.live_page.safety_stale_s = 1.0
+    return w
 
 
 def area_of(page):
@@ -301,6 +306,7 @@ def test_the_camera_going_away_is_said_and_safety_blanks_the_frozen_image(qtbot,
     from app.devices.base import DeviceDisconnected
 
     page = win.live_page
+    page.safety_stale_s = 0.1  # the default rule (--safety-stale-ms 100), under test here
     if not in_child:
         check_safety_policy_off_asks_first_and_the_state_is_said(page)
     page.pipeline_in_child = in_child
