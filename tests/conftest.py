@@ -30,10 +30,22 @@ def plane_calibration_half():
     return simulate_calibration("plane", poses=8, camera_views=10, seed=0, scale=0.5)
 
 
+# Fixtures that cost seconds to build (a calibration, a bench over rendered frames, a
+# rig's area): the tests that use one run on one xdist worker (``--dist loadgroup`` in
+# pyproject.toml), so it is built once, not once per worker. A session fixture shares its
+# group across files; a module fixture's group is its file's.
+SHARED_ONCE = {"plane_calibration_half": "session",   # ~25-40 s
+               "rig_results": "module", "rig_results_full": "module",  # test_refine_rig: 3-37 s
+               "wavy": "module",                                       # test_depth_estimate: 5-12 s
+               "floor_rig": "module"}                                  # test_area: 3-8 s
+
+
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
-    """The tests that use the ~25-40 s plane_calibration_half fixture run on one xdist worker
-    (``--dist loadgroup`` in pyproject.toml), so it is built once, not once per worker."""
     for item in items:
-        if "plane_calibration_half" in getattr(item, "fixturenames", ()):
-            item.add_marker(pytest.mark.xdist_group("plane_calibration_half"))
+        for name in getattr(item, "fixturenames", ()):
+            scope = SHARED_ONCE.get(name)
+            if scope is not None:
+                group = name if scope == "session" else item.module.__name__
+                item.add_marker(pytest.mark.xdist_group(group))
+                break
