@@ -24,11 +24,13 @@ colour -> projector and the projector's lens), onto a grid of ``cell`` x ``cell`
 projector pixels. The mask shown must cover where the intruder will be while it is on
 the projector: until the next frame's mask, plus the pipeline's and the projector's
 latency (``horizon = frame interval + latency_s``). The intrusion's velocity on the
-projector grid (the shift of its centroid from the frame before) predicts that: the mask
-is swept along the velocity over 1.3 x the horizon and dilated by the margin
-(``margin_mm`` at the intruder's distance from the projector) plus half the predicted
-motion; an intrusion without a velocity yet (the frame it enters) is dilated by
-``v_max_mps`` x the horizon in every direction.
+projector grid (the shift of its centroid from the frame before, and over the last
+``VEL_WINDOW_S``: at 90 fps one frame's shift is mostly noise) predicts that: the mask
+is swept along each velocity over 1.3 x the horizon and dilated by the margin
+(``margin_mm`` at the intruder's distance from the projector) plus half the faster
+predicted motion; an intrusion without a velocity yet (the frame it enters) is dilated by
+``v_max_mps`` x the horizon in every direction. A cell is given back to the content only
+when neither this frame's prediction nor the last one's covers it.
 
 Settle: an intrusion that stays still for ``settle_s`` joins the surface model (a box put
 down). Still: the running mean of each pixel's depth (weight ``STILL_ALPHA`` a frame) stays
@@ -136,6 +138,9 @@ def _shift_or(dst: np.ndarray, src: np.ndarray, dx: int, dy: int) -> None:
     np.bitwise_or(dst[yd, xd], src[ys, xs], out=dst[yd, xd])
 
 
+VEL_WINDOW_S = 0.03   # the longer of the two velocity baselines (one frame at 30 fps)
+
+
 class IntrusionDetector:
     """See the module docstring. ``cal``: the calibration (depth model, ``T_color_depth``,
     ``T_proj_color``, projector model); ``depth_roi``: (x0, y0, x1, y1) of the depth frames
@@ -185,9 +190,10 @@ class IntrusionDetector:
         self._z_avg = None
         self._c_ref = None
         self._prev_int = None
-        self._prev_centroid = None
+        self._track: list = []                      # (t_s, centroid) of the intrusion's last frames
         self._prev_t = None
         self.mask: np.ndarray | None = None        # (gh, gw) bool, the last frame's projector mask
+        self._fresh: np.ndarray | None = None      # the last frame's own mask (before the hold)
         self.masked_pct = 0.0
         self.intrusion_px = 0
 
@@ -404,11 +410,9 @@ class IntrusionDetector:
             if zp.size:
                 zp_min = min(zp_min, float(zp.min()))
         if not marked.any():
-            self._prev_centroid = None
+            self._track = []
             self._prev_t = t_s
-            self.mask = np.zeros((gh, gw), bool)
-            self.masked_pct = 0.0
-            return self.mask
+            return self._hold(np.zeros((gh, gw), bool), None)
         rows, cols = np.nonzero(marked)
         centroid = np.array([cols.mean(), rows.mean()])
         px_per_mm = self.fp / max(zp_min, 1.0)              # at the nearest intruding point
@@ -418,20 +422,52 @@ class IntrusionDetector:
         horizon = (dt if dt is not None else 1.0 / 30.0) + cfg.latency_s
         margin = cfg.margin_mm * cells_per_mm + 1.0
         out = marked.copy()
-        if self._prev_centroid is not None and dt is not None:
-            vel = (centroid - self._prev_centroid) / dt          # cells per second
+        vels = self._velocities(centroid, t_s, dt)
+        for vel in vels:
             shift = 1.3 * vel * horizon
             n = int(np.ceil(np.abs(shift).max())) + 1
             for f in np.linspace(0.0, 1.0, n + 1)[1:]:
                 _shift_or(out, marked, int(round(f * shift[0])), int(round(f * shift[1])))
-            radius = margin + 0.5 * float(np.hypot(*vel)) * horizon
+        if vels:
+            radius = margin + 0.5 * max(float(np.hypot(*v)) for v in vels) * horizon
         else:
             radius = margin + 1000.0 * cfg.v_max_mps * horizon * cells_per_mm
-        self._prev_centroid = centroid
         self._prev_t = t_s
         dist = cv2.distanceTransform((out == 0).view(np.uint8), cv2.DIST_L2, 3)
         p = self.pad
-        self.mask = dist[p:p + gh, p:p + gw] <= radius
+        fresh = dist[p:p + gh, p:p + gw] <= radius
+        return self._hold(fresh, fresh if vels else None)
+
+    def _velocities(self, centroid: np.ndarray, t_s: float, dt: float | None) -> list:
+        """The intrusion's velocities on the grid (cells per second) that the mask is swept
+        along: from the frame before, and over the last ``VEL_WINDOW_S`` (at 90 fps one
+        frame's centroid shift is mostly cell noise, and a growing intruder's can fall
+        short; the sweep covers both). None known: an intrusion seen for the first time."""
+        track = self._track
+        vels = []
+        if dt is not None and track:
+            vels.append((centroid - track[-1][1]) / dt)
+            for t_old, c_old in reversed(track[:-1]):
+                span = t_s - t_old
+                if span >= VEL_WINDOW_S:
+                    if span < 0.5:
+                        vels.append((centroid - c_old) / span)
+                    break
+        else:
+            track.clear()
+        track.append((t_s, centroid))
+        del track[:-8]
+        return vels
+
+    def _hold(self, fresh: np.ndarray, keep: np.ndarray | None) -> np.ndarray:
+        """The mask shown: this frame's and the last frame's prediction (a cell is given back
+        to the content only after two depth frames without an intruder predicted in it: at a
+        growing intruder's edge this frame's prediction can fall short of the last one's, and
+        one frame's lost seed is covered). ``keep``: this frame's prediction for the next
+        one (None for a first sighting's 2 m/s blanket, which the next frame's velocity
+        replaces, and when no one is there)."""
+        self.mask = fresh if self._fresh is None else fresh | self._fresh
+        self._fresh = keep
         self.masked_pct = 100.0 * float(np.count_nonzero(self.mask)) / self.mask.size
         return self.mask
 

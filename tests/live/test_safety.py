@@ -60,6 +60,11 @@ def test_a_hand_nearer_than_the_surface_is_cut_where_the_projector_sees_it(scene
     still = det.update(d2, 3 / 30.0)
     assert still[(v[inside] // c).astype(int), (u[inside] // c).astype(int)].all()
     assert 0.02 < still.mean() < 0.5 * mask.mean()     # the 2 m/s blanket is gone
+    # the hand is lost for one frame (gone, or a seed the noise took): the last prediction
+    # still holds its cells; the frame after, it is given back
+    held = det.update(frames[4], 4 / 30.0)
+    assert np.array_equal(held, still)
+    assert not det.update(frames[5], 5 / 30.0).any()
 
 
 def test_missing_depth_inside_the_light_is_an_intrusion(scene):
