@@ -40,7 +40,8 @@ in which pixels moved or whose centroid slid is reset as a whole (a hand that sh
 little never settles; edge noise does not move a centroid), a pixel that joins a component
 takes its clock, and one with more than 1 % (at least 3) of its inner pixels (the seeds
 less their outline, where flying pixels live) higher than ``person_height_mm`` above the
-model, or any missing depth, never settles. Farther than the model (an object taken away) updates
+model, or with missing depth over ``miss_area_mm2`` of the surface (a person-sized hole:
+black hair; a smaller one at its edge is its occlusion shadow), never settles. Farther than the model (an object taken away) updates
 the model at once (it only makes the detector stricter).
 
 :class:`SafetyGate` is what a pipeline holds: the detector, the policy (``mask``: cut the
@@ -348,7 +349,10 @@ class IntrusionDetector:
         size = np.bincount(lab, minlength=n)
         n_moved = np.bincount(lab, weights=moved.ravel(), minlength=n)
         tall = np.bincount(lab, weights=(inner & (self.ref - z > cfg.person_height_mm)).ravel(), minlength=n)
-        n_miss = np.bincount(lab, weights=missing.ravel(), minlength=n)
+        # a person-sized hole (black hair) keeps its component from settling; a smaller one at
+        # its edge is its occlusion shadow (a box 60 mm tall leaves ~400 mm^2 without depth beside it)
+        px_mm = self.ref * np.float32(self.k / self.fx)
+        miss_mm2 = np.bincount(lab, weights=(missing * px_mm * px_mm).ravel(), minlength=n)
         # slid: the component's centroid on the surface (mm) left the one it had when its clock
         # started by more than drift_mm (a resting hand's drift; stable under edge flicker)
         n_seed = np.bincount(labels[seed], minlength=n)
@@ -362,7 +366,7 @@ class IntrusionDetector:
         rx = np.bincount(li[has], weights=ref_x[has], minlength=n) / np.maximum(n_has, 1)
         ry = np.bincount(li[has], weights=ref_y[has], minlength=n) / np.maximum(n_has, 1)
         slid = (n_has < 0.5 * n_seed) | (np.hypot(cx - rx, cy - ry) > cfg.drift_mm)
-        reset = (n_moved > np.maximum(3, 0.01 * n_seed)) | (tall > np.maximum(2, 0.01 * n_seed)) | (n_miss > 0) | slid
+        reset = (n_moved > np.maximum(3, 0.01 * n_seed)) | (tall > np.maximum(2, 0.01 * n_seed)) | (miss_mm2 >= cfg.miss_area_mm2) | slid
         reset[0] = True
         self._still_since[reset[labels]] = t_s
         # the centroid a component had when its clock started, on its pixels (none elsewhere)

@@ -276,7 +276,8 @@ def test_real_d435_noise_and_dropouts_are_not_intrusions(shared_data, name):
 
 def test_a_box_left_still_joins_the_surface_a_drifting_hand_does_not(scene):
     """Settle (settle_s 3 s): a 60 mm box left still is surface 3 s later (the still test
-    ignores the noise of its edges); a flat hand lying there but drifting by +-4 mm at
+    ignores the noise of its edges), with its occlusion shadow too; a still face beside black
+    hair (a person-sized hole) does not; a flat hand lying there but drifting by +-4 mm at
     0.4 Hz (a hand at rest) stays masked for 6 s."""
     rig, cal, roi, frames = scene
     cfg = SafetyConfig()
@@ -308,5 +309,28 @@ def test_a_box_left_still_joins_the_surface_a_drifting_hand_does_not(scene):
     b = run(box, int(fps * 3.5))
     assert min(b[:int(fps * 2.9)]) > 0.02         # masked until it has been still for 3 s
     assert max(b[int(fps * 3.1):]) == 0.0         # then surface
+    # its occlusion shadow (no depth in a strip beside it, well under 1500 mm^2) does not
+    # keep it from settling; a person-sized hole against it (black hair beside a still face) does
+    px_mm2 = (float(np.median(frames[0][frames[0] > 0])) / cal.depth.K[0, 0]) ** 2
+
+    def shadowed(d, t, cols=6, rows=30):
+        d = box(d, t)
+        d[h // 2 - rows // 2:h // 2 + rows // 2, w // 2 + 30:w // 2 + 30 + cols] = 0
+        return d
+
+    assert 300 < 6 * 30 * px_mm2 < 1200
+    sh = run(shadowed, int(fps * 3.5))
+    assert min(sh[:int(fps * 2.9)]) > 0.02 and max(sh[int(fps * 3.1):]) == 0.0
+    assert 24 * 40 * px_mm2 > 2 * 1500
+    hair = run(lambda d, t: shadowed(d, t, cols=24, rows=40), int(fps * 4.5))
+
+    def hole_alone(d, t):
+        d[h // 2 - 20:h // 2 + 20, w // 2 + 30:w // 2 + 54] = 0
+        return d
+
+    alone = run(hole_alone, int(fps * 4.5))
+    # (the hole itself is masked from 250 mm down either way: the face beside it stays masked
+    # too, measured 0.71 of the projector against the hole's 0.64 alone)
+    assert min(hair[2:]) > 1.05 * max(alone[2:])   # the face never joins
     hnd = run(hand, int(fps * 6.0))
     assert min(hnd[2:]) > 0.02                     # never joins
