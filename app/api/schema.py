@@ -201,6 +201,7 @@ STATUS = {
         "correction_area_mm": {"type": ["array", "null"], "items": _num},
         "fps": {"type": ["number", "null"]},
         "latency_ms": {"type": ["number", "null"]},
+        "end_to_end": {"$ref": "#/components/schemas/EndToEndLatency"},
         "frames": {"type": "integer"},
         "blank": {"type": "boolean"},
         "symbols": {"type": "integer"},
@@ -212,6 +213,20 @@ STATUS = {
         "safety": {"$ref": "#/components/schemas/SafetyState"},
         "api_version": {"type": "string"},
         "health": {"$ref": "#/components/schemas/HealthState"},
+    },
+}
+
+END_TO_END = {
+    "type": ["object", "null"], "title": "EndToEndLatency",
+    "description": "from the camera frame's capture (its timestamp where the camera gives one in this host's clock, "
+                   "else its read) to the projector: the projector window's paint in the GUI (at: paint), the "
+                   "projector output's show headless (at: show); over the last frames; null: no live projection. "
+                   "The display's scan-out and the projector's own input lag come on top",
+    "required": ["at", "median_ms", "p95_ms", "shown_fps", "frames"],
+    "properties": {
+        "at": {"enum": ["show", "paint"]},
+        "median_ms": {"type": ["number", "null"]}, "p95_ms": {"type": ["number", "null"]},
+        "shown_fps": {"type": ["number", "null"]}, "frames": {"type": "integer"},
     },
 }
 
@@ -254,7 +269,7 @@ UNCERTAINTY = {
 SCHEMAS = {"Symbol": SYMBOL, "Scene": SCENE, "Projector": PROJECTOR, "Image": IMAGE, "Heartbeat": HEARTBEAT,
            "RobotFrame": ROBOT_FRAME, "Marks": MARKS, "Registration": REGISTRATION, "Error": ERROR, "Ack": ACK,
            "Status": STATUS, "Safety": SAFETY, "SafetyState": SAFETY_STATE, "HealthState": HEALTH_STATE,
-           "Uncertainty": UNCERTAINTY}
+           "Uncertainty": UNCERTAINTY, "EndToEndLatency": END_TO_END}
 
 
 def _ref(name):

@@ -44,6 +44,10 @@ class FrameSet:
         depth_mm: (h, w) float32 depth (Z along the depth camera's optical axis) in mm, 0 = invalid.
         timestamp_ms: device timestamps of the colour and the depth frame.
         frame_number: device frame counters of the colour and the depth frame.
+        host_time_s: when the depth frame was captured, on this host's ``time.perf_counter()``
+            clock, where the device says so (a live D435 in librealsense's global time
+            domain); None where it does not (the virtual rig, a recording): the app takes
+            the moment it read the frame (:mod:`app.live.latency`).
     """
 
     color: np.ndarray
@@ -53,6 +57,7 @@ class FrameSet:
     depth_timestamp_ms: float
     color_frame_number: int
     depth_frame_number: int
+    host_time_s: float | None = None
 
     @property
     def depth_mm(self) -> np.ndarray:

@@ -30,6 +30,12 @@ class LiveOutput:
     ``tag`` (optional, called on the caller's thread with each frame) returns what
     belongs with the frame (the warp map that made it); :meth:`peek` gives both.
 
+    ``stamp`` (optional, called like ``tag``) returns the frame's capture time
+    (:mod:`app.live.latency`; the pipeline's ``shown_captured_s``): :meth:`take` leaves the
+    taken frame's in ``taken_captured_s``, for whoever paints it to measure the latency to
+    its paint. ``on_frame`` (optional, called on the caller's thread after each frame is
+    kept) wakes a reader (the GUI: a queued signal) instead of its polling.
+
     ``sink`` (optional, ``sink(image)`` on the caller's thread) gets every frame as it
     goes out (black while blank). ``keep=False``: nothing is kept (no copy; ``take``
     and ``peek`` give nothing), the output only gates frames on to ``sink``."""
@@ -38,6 +44,11 @@ class LiveOutput:
         self.size = tuple(size)
         self.sink = sink
         self.tag = tag
+        self.stamp = None
+        self.on_frame = None
+        self._latest_stamp = None
+        #: the capture time of the frame :meth:`take` handed out last (None: unknown)
+        self.taken_captured_s: float | None = None
         self.keep = bool(keep)
         self._lock = threading.Lock()
         self._latest: np.ndarray | None = None
@@ -82,11 +93,16 @@ class LiveOutput:
             if not self.keep:
                 return
             tag = self.tag() if self.tag is not None else None
+            stamp = self.stamp() if self.stamp is not None and img is not self._black else None
             with self._lock:
                 self._latest = img
                 self._latest_tag = tag
+                self._latest_stamp = stamp
                 self._seq += 1
             self.fresh.set()
+            wake = self.on_frame
+            if wake is not None:
+                wake()
 
     def set_blank(self, on: bool) -> None:
         """Blank (or not) from now on; blanking shows black at once (a frozen output too)."""
@@ -104,6 +120,7 @@ class LiveOutput:
                 return None
             self._taken = self._seq
             self._given = self._latest
+            self.taken_captured_s = self._latest_stamp
             return self._latest
 
     def peek(self):

@@ -77,6 +77,7 @@ from collections import deque
 import numpy as np
 
 from app.devices.base import DeviceDisconnected
+from app.live.latency import LatencyMeter, capture_time_s
 from app.live.seams import Refiner, RefinerSpec
 from app.live.watchdog import (PROCESSING, FaultLog, Watchdog, backoff_s, check_stalls, describe, frame_problem,
                                show_black, source_ended)
@@ -172,6 +173,12 @@ class LivePipeline:
         self._times = {k: deque(maxlen=window) for k in STAGES}
         self._latency = deque(maxlen=window)
         self._shown_at = deque(maxlen=window)
+        #: camera frame -> projector (app/live/latency.py): recorded here when ``show`` returns;
+        #: a GUI sets ``e2e.at = "paint"`` and records the window's paints itself
+        self.e2e = LatencyMeter(window)
+        #: the capture time (perf_counter s) of the frame being shown (read it from the
+        #: projector's ``show``; None for a re-show of the held surface)
+        self.shown_captured_s: float | None = None
         self.frames = 0
         self.dropped = 0
         self.connected = True
@@ -369,10 +376,11 @@ class LivePipeline:
         :meth:`process` (the show thread's work when pipelined)."""
         frames, t_arrival, t, t0, warp, mask = item
         self.shown_frameset = frames
-        return self._render_and_show(t_arrival, t, t0, warp, threads, mask=mask)
+        return self._render_and_show(t_arrival, t, t0, warp, threads, mask=mask,
+                                     captured=capture_time_s(frames, t_arrival))
 
     def _render_and_show(self, t_arrival: float, t: dict, t0: float | None = None, warp=None,
-                         threads: int | None = None, mask=None) -> np.ndarray:
+                         threads: int | None = None, mask=None, captured: float | None = None) -> np.ndarray:
         t0 = time.perf_counter() if t0 is None else t0
         stage, before = "render", self.shown_coarse
         try:
@@ -403,8 +411,11 @@ class LivePipeline:
                 self.last_frame = self._out
                 return self._out
             self.safety.fresh(t_arrival)      # before show: the fast check must not blank this frame
+            self.shown_captured_s = captured
             self.projector.show(out)
             t3 = time.perf_counter()
+            if self.e2e.at == "show":
+                self.e2e.record(captured, t3)
         except Exception as exc:
             self.shown_coarse = before
             what = {"render": "the content failed to render", "warp": "the pre-warp failed",
@@ -667,7 +678,7 @@ class LivePipeline:
         fps = (len(shown) - 1) / (shown[-1] - shown[0]) if len(shown) > 1 and shown[-1] > shown[0] else None
         return {"stages_ms": med, "fps": fps,
                 "latency_ms": float(np.median(latency)) if latency else None,
-                "frames": self.frames, "dropped": self.dropped, "connected": self.connected,
+                "end_to_end": self.e2e.summary(), "frames": self.frames, "dropped": self.dropped, "connected": self.connected,
                 "last_error": self.last_error, "notices": list(self.notices), "method": self.warper.method,
                 "safety": self.safety.state(), **self._faults.stats()}
 

@@ -65,6 +65,7 @@ from collections import deque
 import numpy as np
 
 from app.devices.base import DeviceDisconnected
+from app.live.latency import LatencyMeter, capture_time_s
 from app.live.seams import Refiner, RefinerSpec, ShownReporting, WarpReport
 from app.live.watchdog import (FaultLog, Watchdog, backoff_s, check_stalls, describe, frame_problem,
                                show_black, source_ended)
@@ -140,6 +141,9 @@ class ProcessPipeline:
         self._child_stats: dict = {}
         self._stats_lock = threading.Lock()
         self._latency = deque(maxlen=window)
+        #: camera frame -> projector (app/live/latency.py), as LivePipeline's
+        self.e2e = LatencyMeter(window)
+        self.shown_captured_s: float | None = None
         self._shown_at = deque(maxlen=window)
         self._sent: dict[int, tuple[object, float]] = {}    # frame id -> (frame set, read at)
         self._next_id = 0
@@ -533,8 +537,12 @@ class ProcessPipeline:
             self.surface_mm = surface
         if fs is not None:
             self.shown_frameset = fs
+        captured = capture_time_s(fs, t_read) if t_read is not None else None
+        self.shown_captured_s = captured
         try:
             self.projector.show(slots[slot])
+            if self.e2e.at == "show":
+                self.e2e.record(captured)
         except Exception as exc:   # that frame is not shown; the next may be
             self._fault("show", f"the projector failed to show the frame: {describe(exc)}")
             return
@@ -564,7 +572,8 @@ class ProcessPipeline:
         from app.live.pipeline import STAGES
 
         return {"stages_ms": child.get("stages_ms", {k: None for k in STAGES}), "fps": fps,
-                "latency_ms": float(np.median(latency)) if latency else None, "frames": self.frames,
+                "latency_ms": float(np.median(latency)) if latency else None, "end_to_end": self.e2e.summary(),
+                "frames": self.frames,
                 "dropped": max(0, self._next_id - self.frames - len(self._sent)), "connected": self.connected,
                 "last_error": self.last_error or child.get("last_error"), "notices": list(self.notices),
                 "method": self.warper.method, "restarts": self._restarts, "safety": self.safety.state(),

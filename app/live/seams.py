@@ -176,6 +176,9 @@ class Pipeline(Protocol):
         last_frameset: the frame set read (and processed) last; shown_frameset: the
             one whose image was shown last; shown_coarse: the coarse map that made it.
         safety: its :class:`SafetyControl` (``stats()["safety"]`` is its ``state()``).
+        e2e: its :class:`~app.live.latency.LatencyMeter`, camera frame to projector
+            (``stats()["end_to_end"]``); shown_captured_s: the capture time of the frame
+            being shown (read it from the projector's ``show``).
     """
 
     source: Any
@@ -197,6 +200,8 @@ class Pipeline(Protocol):
     shown_frameset: Any
     shown_coarse: np.ndarray | None
     safety: SafetyControl
+    e2e: Any
+    shown_captured_s: float | None
 
     @property
     def content(self) -> Content: ...

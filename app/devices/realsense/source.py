@@ -465,9 +465,15 @@ class RealSenseSource:
             self._note_frame("depth", d_num)
             if c is not None:
                 self._note_frame("color", c_num)
+        d_ts = float(d.get_timestamp())
+        host_t = None
+        if self.bag is None and d.get_frame_timestamp_domain() == rs.timestamp_domain.global_time:
+            # librealsense's global time is this host's system clock (ms since the epoch):
+            # the frame's age now, on the monotonic clock the pipeline measures with
+            host_t = time.perf_counter() - max(0.0, time.time() - d_ts / 1000.0)
         return FrameSet(color=color, depth_raw=depth, depth_unit_mm=self.depth_unit_mm,
-                        color_timestamp_ms=c_ts, depth_timestamp_ms=float(d.get_timestamp()),
-                        color_frame_number=c_num, depth_frame_number=d_num)
+                        color_timestamp_ms=c_ts, depth_timestamp_ms=d_ts,
+                        color_frame_number=c_num, depth_frame_number=d_num, host_time_s=host_t)
 
     def _end_message(self) -> str:
         """The end of the recording, in words: "ended", or "ended early" where the file is cut short."""
