@@ -74,12 +74,16 @@ class _Canvas(QWidget):
         self.setFocusPolicy(Qt.FocusPolicy.StrongFocus)
         self.image: QImage | None = None
         self.pixels: np.ndarray | None = None   # the memory ``image`` shows (BGRA)
+        self._unpainted = False                 # a new frame waits for its paint
+        self._captured_s: float | None = None   # its capture time (app/live/latency.py)
 
-    def set_frame(self, frame: np.ndarray | None) -> None:
+    def set_frame(self, frame: np.ndarray | None, captured_s: float | None = None) -> None:
         if frame is None:
             self.image = self.pixels = None
         else:
             self.image, self.pixels = frame_to_qimage(frame)
+        self._unpainted = True
+        self._captured_s = captured_s
         self.update()
 
     def paintEvent(self, event) -> None:
@@ -97,6 +101,11 @@ class _Canvas(QWidget):
             img.setDevicePixelRatio(dpr)
             p.drawImage(QPoint(0, 0), img)
         p.end()
+        if self._unpainted:         # (a frame replaced before its paint was never painted)
+            self._unpainted = False
+            cb = self._owner.on_painted
+            if cb is not None:
+                cb(self._captured_s)
 
     def keyPressEvent(self, event: QKeyEvent) -> None:
         if event.key() == Qt.Key.Key_Escape:
@@ -142,6 +151,9 @@ class ProjectorWindow(QObject):
         self.lost = False
         self._grey = False
         self._disposed = False
+        #: called on the GUI thread after each new frame's paint, with its capture time
+        #: (``show(..., captured_s=)``; None: not known): the Live page's end-to-end latency
+        self.on_painted = None
         app = QGuiApplication.instance()
         app.screenRemoved.connect(self._on_screen_removed)
         app.screenAdded.connect(self._on_screen_added)
@@ -162,10 +174,12 @@ class ProjectorWindow(QObject):
         scr = self.screen()
         return native_size(scr) if scr is not None else (0, 0)
 
-    def show(self, image: np.ndarray) -> None:
+    def show(self, image: np.ndarray, captured_s: float | None = None) -> None:
+        """Display ``image`` ((H, W) grey or (H, W, 3) BGR at :attr:`size`); ``captured_s``:
+        its camera frame's capture time (perf_counter s), handed to ``on_painted``."""
         img = check_projector_frame(image, self.size)
         self._grey = img.ndim == 2
-        self.widget.set_frame(img)   # its own copy: the caller may reuse ``image`` at once
+        self.widget.set_frame(img, captured_s)   # its own copy: the caller may reuse ``image`` at once
         if self.mirror is not None:
             self.mirror.show(self.frame)
         self.shown.emit()

@@ -473,3 +473,33 @@ def test_predicted_error_map_is_drawn_over_the_correction_area(qtbot, win):
     img = items[0].image.reshape(-1, 3).astype(int)
     top = img[np.argmax(img.sum(axis=1))]
     assert top[0] > 200 and top[1] > 200 and top[2] < 80       # viridis' yellow at the largest sigma
+
+
+def test_live_measures_camera_to_projector_window_paint_and_shows_it(qtbot, win):
+    """Issue 18: each new frame wakes the GUI, which paints it in the projector window; the
+    latency from its camera frame's capture to the end of that paint is measured there
+    (the pipeline's ``stats()["end_to_end"]``, ``at == "paint"``), and the page says it."""
+    import time
+
+    from PySide6.QtWidgets import QApplication
+
+    page = win.live_page
+    pwin = win.controller.window
+    pwin.open_on(QApplication.primaryScreen())
+    qtbot.waitUntil(pwin.is_open, timeout=10000)
+    paints = []
+    start(qtbot, page, frames=2)
+    record = pwin.on_painted
+    assert record is not None and page.pipeline.e2e.at == "paint"
+    pwin.on_painted = lambda c: (paints.append((time.perf_counter(), c)), record(c))
+    qtbot.waitUntil(lambda: len(paints) >= 8, timeout=30000)
+    e = page.pipeline.stats()["end_to_end"]
+    # the frames' capture times are their reads (the rig renders when read): the window's
+    # paint comes after the pipeline's show of the same frame, never before it
+    lat = [1000.0 * (t - c) for t, c in paints if c is not None]
+    assert len(lat) >= 8 and min(lat) > 0
+    assert e["at"] == "paint" and e["frames"] >= len(paints) and e["median_ms"] > 0
+    qtbot.waitUntil(lambda: "camera to projector window: median" in page.stats.text(), timeout=10000)
+    page.stop()
+    assert pwin.on_painted is None
+    pwin.close()

@@ -97,6 +97,8 @@ class LivePage(QWidget):
     content_changed = Signal(object)
     #: (x_mm, y_mm) of a symbol placed by a click
     symbol_placed = Signal(float, float)
+    #: a new projector frame is in the Live output (emitted on the pipeline's thread, queued)
+    frame_ready = Signal()
 
     def __init__(self, session: Session, controller: DeviceController, parent=None) -> None:
         from app.content import GridContent, symbol_names
@@ -315,8 +317,14 @@ class LivePage(QWidget):
         for sb in self.eye:
             sb.valueChanged.connect(lambda _: self._view_changed())
         self.view.scene().sigMouseClicked.connect(self._clicked)
+        # each new frame wakes the GUI (frame_ready, queued from the pipeline's thread, at most
+        # one waiting); the timer is for the figures and views while no frame comes
+        self._wake_pending = False
+        #: False: no wake-ups, the timer polls every 15 ms (the version before; bench --gui --poll)
+        self.wake_on_frame = True
+        self.frame_ready.connect(self.pull_frames, Qt.ConnectionType.QueuedConnection)
         self.timer = QTimer(self)
-        self.timer.setInterval(15)
+        self.timer.setInterval(40)
         self.timer.timeout.connect(self.pull_frames)
         self._unsubscribe = session.subscribe(self._model_changed)
         self._content_mode = "grid"
@@ -427,6 +435,13 @@ class LivePage(QWidget):
             warper, grid = pipe.warper, pipe.grid
             # the map that made each frame travels with it (read on the show thread, inside show)
             self.output.tag = lambda: (pipe.shown_coarse, warper.us, warper.vs, grid)
+            # and its camera frame's capture time, to the projector window's paint (app/live/latency.py)
+            self.output.stamp = lambda: pipe.shown_captured_s
+            self.output.on_frame = self._wake if self.wake_on_frame else None
+            win = self.controller.window
+            if win.is_open():
+                pipe.e2e.at = "paint"
+                win.on_painted = pipe.e2e.record
             pipe.start()   # (the pipeline's process: RuntimeError, with nothing left behind, if it cannot)
         except (ValueError, RuntimeError) as exc:
             self.controller.resume_preview()
@@ -437,15 +452,25 @@ class LivePage(QWidget):
         favour_gui_thread()   # the pipeline's and the views' threads yield the CPU to the GUI thread
         if self.content_router is not None:
             self.content_router(self.content)          # the robot API draws its symbols over it
+        self.timer.setInterval(40 if self.wake_on_frame else 15)
         self.timer.start()
         self.session.set_step("live", StepStatus("active", "live projection running"))
         self._update()
         return True
 
+    def _wake(self) -> None:
+        """On the pipeline's thread: a frame came; the GUI pulls it (one wake-up waits at most)."""
+        if not self._wake_pending:
+            self._wake_pending = True
+            self.frame_ready.emit()
+
     def stop(self) -> None:
         if self.pipeline is None:
             return
         self.timer.stop()
+        if self.output is not None:
+            self.output.on_frame = None
+        self.controller.window.on_painted = None
         self.pipeline.stop()
         self.pipeline = None
         self._stop_feeder()
@@ -482,11 +507,12 @@ class LivePage(QWidget):
     def pull_frames(self) -> None:
         """The GUI timer: the newest projector frame to the projector window; the views
         (prepared by the feeder's thread) to their image items, when they changed."""
+        self._wake_pending = False
         img = self.output.take() if self.output is not None else None
         if img is not None:
             win = self.controller.window
             if win.is_open():
-                win.show(fit_1to1(img, win.size))
+                win.show(fit_1to1(img, win.size), captured_s=self.output.taken_captured_s)
             self.frames_shown += 1
         self._show_views()
         p = self.pipeline
@@ -501,10 +527,16 @@ class LivePage(QWidget):
             fps = f"{s['fps']:.1f}" if s["fps"] else "-"
             lat = f"{s['latency_ms']:.0f}" if s["latency_ms"] is not None else "-"
             st = ", ".join(f"{k[:-3]} {v:.1f}" for k, v in s["stages_ms"].items() if v is not None)
+            e = s.get("end_to_end") or {}
+            e2e = ""
+            if e.get("median_ms") is not None:
+                where = "projector window" if e["at"] == "paint" else "projector"
+                e2e = (f" (camera to {where}: median {e['median_ms']:.0f} ms, 95th percentile "
+                       f"{e['p95_ms']:.0f} ms, {e['shown_fps'] or 0:.1f} fps)")
             fault = s.get("fault")
             err = (f"FAULT: {fault['message']}" if fault else s["last_error"]) or \
                 (self.feeder.last_error if self.feeder is not None else "")
-            self.stats.setText(f"{fps} fps, latency {lat} ms, {s['frames']} frames shown ({s['dropped']} stale "
+            self.stats.setText(f"{fps} fps, latency {lat} ms{e2e}, {s['frames']} frames shown ({s['dropped']} stale "
                                f"camera frames skipped); stages (ms): {st}" + (f"; {err}" if err else ""))
             self.stats.setStyleSheet("color: #c00000; font-weight: bold" if fault or not s["connected"] else "")
             self.show_safety(s.get("safety"))
