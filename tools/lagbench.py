@@ -46,6 +46,8 @@ import statistics
 import sys
 import time
 
+from ui.bench_gui import PacedReplay, probed  # (one home: the bench --gui command's)
+
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tools.lagbench", description=__doc__.split("\n\n")[0])
@@ -134,65 +136,6 @@ def main(argv: list[str] | None = None) -> int:
         for k, v in res.items():
             print(f"{k:16s} {v}")
     return 0
-
-
-class PacedReplay:
-    """A frame source that replays ``n`` frame sets read from ``source`` at ``fps``
-    (the next one is due 1/fps after the last was due, as from a camera; a reader
-    that falls behind gets the due one at once), with fresh timestamps and frame
-    numbers. Everything else (identity, models, ...) is the wrapped source's."""
-
-    def __init__(self, source, fps: float, n: int = 6) -> None:
-        import dataclasses
-
-        self._source = source
-        self._sets = [source.read(30.0) for _ in range(n)]
-        self._replace = dataclasses.replace
-        self._period = 1.0 / fps
-        self._due = time.monotonic()
-        self._i = 0
-
-    def __getattr__(self, name):
-        return getattr(self._source, name)
-
-    def read(self, timeout_s: float = 1.0):
-        self._due = max(self._due + self._period, time.monotonic() - self._period)
-        wait = self._due - time.monotonic()
-        if wait > timeout_s:
-            time.sleep(timeout_s)
-            raise TimeoutError("no frame in time")
-        if wait > 0:
-            time.sleep(wait)
-        fs = self._sets[self._i % len(self._sets)]
-        self._i += 1
-        t = self._due * 1000.0
-        return self._replace(fs, color_timestamp_ms=t, depth_timestamp_ms=t, color_frame_number=self._i,
-                             depth_frame_number=self._i)
-
-    def close(self) -> None:
-        self._source.close()
-
-
-def probed(spin, seconds: float, watch: bool, prefix: str) -> dict:
-    """The lag probe over ``seconds`` of the event loop, with the host-pause
-    watchers when ``watch``: ``{prefix}_worst_ms``, ``_p99_ms``, and with the
-    watchers ``_unexplained_ms``, ``{prefix}_host_pause_ms`` and ``realtime``."""
-    from app.system.host_pauses import HostPauseWatch
-    from ui.workers import LagProbe
-
-    probe = LagProbe(5)
-    w = HostPauseWatch().start() if watch else None
-    probe.start()
-    spin(seconds)
-    probe.stop()
-    row = {f"{prefix}_worst_ms": probe.worst_ms, f"{prefix}_p99_ms": probe.percentile_ms(99)}
-    if w is not None:
-        w.stop()
-        row.update({f"{prefix}_unexplained_ms": probe.worst_unexplained_ms(w.pauses),
-                    f"{prefix}_strict_ms": probe.worst_unexplained_ms(w.pauses, strict=True),
-                    f"{prefix}_host_pause_ms": w.worst_pause_ms(), "realtime": w.realtime})
-    row[f"{prefix}_worst_stalls"] = probe.breakdown(3, w.pauses if w is not None else None)
-    return row
 
 
 def _preview_run(win, spin, seconds: float, watch: bool) -> dict:

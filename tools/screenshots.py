@@ -19,10 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
-SCREENS = {"screens": [
-    {"name": "main", "x": 0, "y": 0, "width": 1400, "height": 860, "dpr": 1.0},
-    {"name": "projector", "x": 1400, "y": 0, "width": 1920, "height": 1080, "dpr": 1.0},
-]}
+from ui.bench_gui import SCREENS  # the operator's screen and a 1920x1080 projector
 
 
 def main(argv: list[str] | None = None) -> int:

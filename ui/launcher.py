@@ -94,6 +94,10 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] == "serve" and any(a == "--projector-screen" or a.startswith("--projector-screen=")
                                            for a in argv):
         argv = serve_gui_argv(argv[1:])      # a real projector is a screen: the GUI's Live with the API
+    elif argv and argv[0] == "bench" and "--gui" in argv:
+        from ui.bench_gui import main as bench_gui   # the operator GUI's Live, measured (Qt from here on)
+
+        return bench_gui(argv[1:])
     elif (argv and argv[0] in _subcommands()) or argv == ["--version"]:
         from app.cli.main import main as cli_main
 

@@ -53,6 +53,10 @@ def register(sub) -> None:
     b.add_argument("--full-depth", action="store_true",
                    help="refine the whole depth frame, not only the part the projector's rays can cross")
     b.add_argument("--json", action="store_true", help="print one JSON object")
+    b.add_argument("--gui", action="store_true",
+                   help="the operator GUI's Live instead: input and painted fps, camera-to-window latency, GUI "
+                        "stalls (omnisurface bench --gui [--fps 90] [--seconds 20] [--scale 1] [--runs N] "
+                        "[--threads] [--json]; ui/bench_gui.py)")
     add_realism_arguments(b)
 
     d = sub.add_parser("demo", help="headless demo on the virtual rig, with pictures")
@@ -186,6 +190,9 @@ def _evaluate_photometric(args, cal, surface) -> int:
 
 def cmd_bench(args) -> int:
     from app.bench.live import run_bench
+
+    if args.gui:      # (the omnisurface command runs it: ui.launcher; the core has no Qt)
+        return fail("bench --gui runs the Qt GUI: start it with the omnisurface command")
 
     if args.frames < 1:
         return fail("--frames must be at least 1")
