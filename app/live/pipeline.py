@@ -179,6 +179,8 @@ class LivePipeline:
         #: the capture time (perf_counter s) of the frame being shown (read it from the
         #: projector's ``show``; None for a re-show of the held surface)
         self.shown_captured_s: float | None = None
+        #: the safety mask that cut the frame being shown (None: nothing cut; read it from ``show``)
+        self.shown_mask: np.ndarray | None = None
         self.frames = 0
         self.dropped = 0
         self.connected = True
@@ -412,6 +414,7 @@ class LivePipeline:
                 return self._out
             self.safety.fresh(t_arrival)      # before show: the fast check must not blank this frame
             self.shown_captured_s = captured
+            self.shown_mask = mask if isinstance(mask, np.ndarray) and mask.any() else None
             self.projector.show(out)
             t3 = time.perf_counter()
             if self.e2e.at == "show":

@@ -144,6 +144,7 @@ class ProcessPipeline:
         #: camera frame -> projector (app/live/latency.py), as LivePipeline's
         self.e2e = LatencyMeter(window)
         self.shown_captured_s: float | None = None
+        self.shown_mask: np.ndarray | None = None
         self._shown_at = deque(maxlen=window)
         self._sent: dict[int, tuple[object, float]] = {}    # frame id -> (frame set, read at)
         self._next_id = 0
@@ -539,6 +540,7 @@ class ProcessPipeline:
             self.shown_frameset = fs
         captured = capture_time_s(fs, t_read) if t_read is not None else None
         self.shown_captured_s = captured
+        self.shown_mask = stats.get("mask") if stats is not None else None
         try:
             self.projector.show(slots[slot])
             if self.e2e.at == "show":
@@ -705,7 +707,8 @@ class _SlotOutput:
             return
         fs = p.shown_frameset           # a _Depth (or None before the first frame)
         s = p.stats()                   # the stage times so far (this frame's are added once show returns)
-        stats = {"stages_ms": s["stages_ms"], "last_error": s["last_error"], "safety": s["safety"]}
+        stats = {"stages_ms": s["stages_ms"], "last_error": s["last_error"], "safety": s["safety"],
+                 "mask": p.shown_mask}    # (a small bool grid, only while someone is cut out)
         self.send(("shown", (slot, fs.fid if fs is not None else None, p.shown_coarse, p.warper.coarse_plane,
                              _shrunk(p.surface_mm, self.surface_max_w), stats)))
 

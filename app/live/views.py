@@ -10,7 +10,10 @@ lookup table: pyqtgraph's fastest path). Every image it makes is new, never
 written again, so the GUI may hold it as long as it likes.
 
 The projector frame on view comes with its tag (the warp map that made it), so a
-click in the view is mapped through the map of the frame the operator sees.
+click in the view is mapped through the map of the frame the operator sees. Where the
+safety masking cut someone out of that frame (``mask_of(tag)``: the mask and its cell
+size), the view shows the cut cells tinted red (:func:`tint_mask`): on black content the
+cut alone would not show.
 
 No Qt here.
 """
@@ -42,6 +45,27 @@ def shrink(img: np.ndarray, max_w: int, interpolation: int, rgb: bool) -> np.nda
     if rgb and out.ndim == 3:
         return cv2.cvtColor(out, cv2.COLOR_BGR2RGB)
     return out.copy() if out is img else out
+
+
+#: the tint of masked cells in the projector view (RGB) and its weight
+MASK_RGB = (255, 0, 0)
+MASK_ALPHA = 0.5
+
+
+def tint_mask(view_rgb: np.ndarray, mask: np.ndarray, cell: int, frame_size: tuple[int, int]) -> np.ndarray:
+    """``view_rgb`` (the projector frame of ``frame_size`` (w, h) shrunk) with the cells of
+    ``mask`` (a grid of ``cell`` x ``cell`` frame pixels, True = cut) tinted red, in place."""
+    h, w = view_rgb.shape[:2]
+    W, H = frame_size
+    gh, gw = mask.shape
+    # the grid onto the view's pixels: each view pixel takes the cell its centre falls in
+    cols = np.minimum(((np.arange(w) + 0.5) * (W / w) // cell).astype(np.intp), gw - 1)
+    rows = np.minimum(((np.arange(h) + 0.5) * (H / h) // cell).astype(np.intp), gh - 1)
+    m = mask[rows[:, None], cols[None, :]]
+    if m.any():
+        red = np.asarray(MASK_RGB, np.float32)
+        view_rgb[m] = np.round(MASK_ALPHA * red + (1.0 - MASK_ALPHA) * view_rgb[m]).astype(np.uint8)
+    return view_rgb
 
 
 def depth_view(depth_mm: np.ndarray, max_w: int, depth_range_mm: tuple[float, float], lut: np.ndarray) -> np.ndarray:
@@ -84,8 +108,9 @@ class ViewFeeder:
     """
 
     def __init__(self, output, pipeline, widths: tuple[int, int, int], depth_range_mm: tuple[float, float],
-                 lut: np.ndarray, max_fps: float = 30.0) -> None:
+                 lut: np.ndarray, max_fps: float = 30.0, mask_of=None) -> None:
         self.output, self.pipeline = output, pipeline
+        self.mask_of = mask_of
         self.widths = widths
         self.depth_range_mm = depth_range_mm
         self.lut = np.asarray(lut, np.uint8)
@@ -138,6 +163,9 @@ class ViewFeeder:
                 self._seq_done = seq
                 v.frame = shrink(img, self.widths[0], cv2.INTER_AREA, rgb=True)
                 v.frame_size, v.tag = img.shape[1::-1], tag
+                masked = self.mask_of(tag) if self.mask_of is not None and tag is not None else None
+                if masked is not None and masked[0] is not None:   # (shrink made v.frame: it is new)
+                    tint_mask(v.frame, masked[0], masked[1], v.frame_size)
             p = self.pipeline
             fs = p.last_frameset if p is not None else None
             if fs is not None and fs is not self._fs_done:

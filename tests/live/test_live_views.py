@@ -144,3 +144,25 @@ def test_feeder_thread_follows_the_output():
     finally:
         feeder.stop()
     assert feeder.last_error == ""
+
+
+def test_the_cells_the_safety_mask_cut_are_tinted_red_in_the_projector_view():
+    """A frame whose tag carries a safety mask (8 px cells): the projector view shows those
+    cells half red over the frame, the rest as it is."""
+    lut = pg.colormap.get("turbo").getLookupTable(0.0, 1.0, 256, alpha=False, mode="byte")
+    mask = np.zeros((1080 // 8, 1920 // 8), bool)
+    mask[10:20, 40:60] = True                          # frame pixels x 320-479, y 80-159
+    out = LiveOutput((1920, 1080), tag=lambda: ("map", mask))
+    feeder = ViewFeeder(out, FakePipeline(), (960, 640, 424), (300.0, 800.0), lut,
+                        mask_of=lambda tag: (tag[1], 8))
+    out.show(np.full((1080, 1920, 3), 100, np.uint8))   # grey content
+    assert feeder.prepare()
+    v = feeder.take().frame                             # half size, RGB
+    red = v[40:80, 160:240]                             # the cut cells, at half size
+    assert (red == [178, 50, 50]).all()                 # 0.5 x (255, 0, 0) + 0.5 x 100
+    assert (v[:40] == 100).all() and (v[80:] == 100).all() and (v[:, :160] == 100).all() and (v[:, 240:] == 100).all()
+    # no mask (nothing cut): the view as it is
+    mask[:] = False
+    out.show(np.full((1080, 1920, 3), 100, np.uint8))
+    feeder.prepare()
+    assert (feeder.take().frame == 100).all()

@@ -334,3 +334,50 @@ def test_a_box_left_still_joins_the_surface_a_drifting_hand_does_not(scene):
     assert min(hair[2:]) > 1.05 * max(alone[2:])   # the face never joins
     hnd = run(hand, int(fps * 6.0))
     assert min(hnd[2:]) > 0.02                     # never joins
+
+
+@pytest.mark.parametrize("in_child", [False, True], ids=["threads", "process"])
+def test_the_shown_frame_comes_with_the_mask_that_cut_it(in_child):
+    """Both pipelines hand the projector, with each frame, the safety mask that cut it
+    (``shown_mask``, read inside ``show``), for the Live page's view: a head leaning into
+    the light is cut, and every cut cell of the frame is black."""
+    import threading
+    import time
+
+    from app.content import GridContent
+    from app.live.pipeline import LivePipeline
+    from app.live.process import ProcessPipeline
+    from app.sim.intruders import Intruder, head_leaning
+    from app.surface.area import detect_projection_area
+
+    rig = make_rig("wavy", 0.25, 0)
+    cal = rig.truth.calibration()
+    detect_projection_area(rig.camera, rig.projector, cal)
+    got = []
+
+    class Out:
+        size = rig.projector.size
+
+        def show(self, image):
+            m = pipe.shown_mask
+            if m is not None and m.mean() < 0.6 and not got:   # (past a first sighting's 2 m/s blanket)
+                got.append((image.copy(), m.copy()))
+
+    kind = ProcessPipeline if in_child else LivePipeline
+    pipe = kind(rig.camera, Out(), cal, GridContent(), safety=SafetyConfig(blank_after_s=None))
+    head = head_leaning()
+    # (absent while the workspace is learned, then well into the light at once)
+    rig.set_intruders([Intruder("head", lambda t: [] if t < 0.1 else head.shapes(t + 0.7))])
+    pipe.start()
+    try:
+        t0 = time.monotonic()
+        while not got and time.monotonic() - t0 < 60:
+            time.sleep(0.02)
+    finally:
+        pipe.stop()
+    assert got, "no frame came with a mask"
+    image, mask = got[0]
+    c = SafetyConfig().cell
+    assert mask.shape == (-(-image.shape[0] // c), -(-image.shape[1] // c)) and mask.any()
+    cut = np.repeat(np.repeat(mask, c, 0), c, 1)[:image.shape[0], :image.shape[1]]
+    assert not image[cut].any() and image[~cut].any()

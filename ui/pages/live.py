@@ -434,7 +434,7 @@ class LivePage(QWidget):
                         **extra)
             warper, grid = pipe.warper, pipe.grid
             # the map that made each frame travels with it (read on the show thread, inside show)
-            self.output.tag = lambda: (pipe.shown_coarse, warper.us, warper.vs, grid)
+            self.output.tag = lambda: (pipe.shown_coarse, warper.us, warper.vs, grid, pipe.shown_mask)
             # and its camera frame's capture time, to the projector window's paint (app/live/latency.py)
             self.output.stamp = lambda: pipe.shown_captured_s
             self.output.on_frame = self._wake if self.wake_on_frame else None
@@ -490,11 +490,14 @@ class LivePage(QWidget):
             self.pipeline.freeze_surface = bool(on)
 
     def _start_feeder(self, pipeline) -> None:
+        from app.live.safety import SafetyConfig
         from app.live.views import ViewFeeder
 
         self._stop_feeder()
+        cell = SafetyConfig().cell     # (the page's configurations keep the default grid)
         self.feeder = ViewFeeder(self.output, pipeline, (PROJECTOR_VIEW_MAX_W, CAMERA_VIEW_MAX_W, DEPTH_VIEW_MAX_W),
-                                 DEPTH_RANGE_MM, self.depth_lut, max_fps=VIEWS_MAX_FPS)
+                                 DEPTH_RANGE_MM, self.depth_lut, max_fps=VIEWS_MAX_FPS,
+                                 mask_of=lambda tag: (tag[4], cell) if len(tag) > 4 else None)
         self.feeder.start()
 
     def _stop_feeder(self) -> None:
@@ -695,7 +698,7 @@ class LivePage(QWidget):
 
         if self._click_map is None or self._click_map[0] is None:
             return None
-        coarse, us, vs, grid = self._click_map
+        coarse, us, vs, grid = self._click_map[:4]
         p = self.vb.mapSceneToView(scene_pos)
         return plane_at_projector_px(coarse, us, vs, grid, p.x() - 0.5, p.y() - 0.5)
 
