@@ -11,7 +11,9 @@ projector window goes on the last screen). The depth stream is a few of the rig'
 sets replayed at ``--fps`` (:class:`PacedReplay`: each due 1/fps after the last, as from a
 camera; the rig itself renders 5-25 fps here), each stamped with its due time as its capture
 time. Live runs its pipeline as the app does, in its child process (``--threads``: on
-threads of the GUI's process).
+threads of the GUI's process). The replay does not look at the rig's projector, so the
+frames are not handed to it (a copy of each frame to the rig's process that a real set-up
+does not make; ``--feed-rig``: they are).
 
 Per run, first ``seconds / 2`` with nothing of ours running (the host's own stalls), then
 ``seconds`` of Live. Printed (medians over the runs; ``max_over_runs``: the worst run's):
@@ -27,7 +29,10 @@ Per run, first ``seconds / 2`` with nothing of ours running (the host's own stal
   :class:`app.system.host_pauses.HostPauseWatch`; ``--no-watch``: none), ``host_pause_ms``
   the longest such pause, and ``idle_stall_ms_max`` the worst stall with nothing of ours
   running: the host's own figure beside ours (docs/gui-responsiveness.md);
-* ``pipeline_fps``: frames the pipeline handed to the GUI per second.
+* ``pipeline_fps``: frames the pipeline handed to the GUI per second; ``pipeline_latency_ms``:
+  its median from the camera read to that hand-over (the part of the latency before the
+  GUI); ``paint_ms_median``: the projector window's paint of a frame; ``child_stages_ms``:
+  the pipeline's stage times (last run).
 """
 
 from __future__ import annotations
@@ -213,13 +218,17 @@ def live_run(win, spin, seconds: float, watch: bool, threads: bool = False, poll
     live = probed(spin, seconds, watch, "live")
     dt = time.perf_counter() - t0
     pwin.on_painted = record
+    st = page.pipeline.stats()
+    paint_ms = list(pwin.paint_ms)[-len(paints):] if paints else []
     lat = np.array([1000.0 * (t - c) for t, c in paints if c is not None])
     row = {**idle, **live, "realtime": idle.get("realtime", False) and live.get("realtime", False),
            "input_fps": (src.reads - reads0) / dt if reads0 is not None else None,
            "shown_fps": len(paints) / dt,
            "latency_ms_median": float(np.median(lat)) if lat.size else None,
            "latency_ms_p95": float(np.percentile(lat, 95)) if lat.size else None,
-           "pipeline_fps": (page.pipeline.frames - f0) / dt, "views_fps": (page.views_shown - v0) / dt}
+           "pipeline_fps": (page.pipeline.frames - f0) / dt, "views_fps": (page.views_shown - v0) / dt,
+           "pipeline_latency_ms": st["latency_ms"], "paint_ms_median": float(np.median(paint_ms)) if paint_ms else None,
+           "child_stages_ms": st["stages_ms"]}
     page.stop()
     return row
 
@@ -228,11 +237,13 @@ def live_run(win, spin, seconds: float, watch: bool, threads: bool = False, poll
 KEYS = {"input_fps": "input_fps", "shown_fps": "shown_fps", "latency_ms_median": "latency_ms_median",
         "latency_ms_p95": "latency_ms_p95", "gui_stall_ms_max": "live_worst_ms",
         "gui_stall_unexplained_ms": "live_unexplained_ms", "host_pause_ms": "live_host_pause_ms",
-        "idle_stall_ms_max": "idle_worst_ms", "pipeline_fps": "pipeline_fps", "views_fps": "views_fps"}
+        "idle_stall_ms_max": "idle_worst_ms", "pipeline_fps": "pipeline_fps", "views_fps": "views_fps",
+        "pipeline_latency_ms": "pipeline_latency_ms", "paint_ms_median": "paint_ms_median"}
 
 
 def run_gui_bench(fps: float = 90.0, seconds: float = 20.0, scale: float = 1.0, runs: int = 1,
-                  threads: bool = False, watch: bool = True, progress=None, poll: bool = False) -> dict:
+                  threads: bool = False, watch: bool = True, progress=None, poll: bool = False,
+                  feed_rig: bool = False) -> dict:
     """The bench (module docstring) in this process (its QApplication is made here)."""
     from PySide6.QtWidgets import QApplication
 
@@ -252,6 +263,8 @@ def run_gui_bench(fps: float = 90.0, seconds: float = 20.0, scale: float = 1.0, 
         win.controller.pause_preview()
         say(f"reading {6} frame sets to replay at {fps:g} fps ...")
         win.controller.device.source = PacedReplay(win.controller.device.source, fps)
+        if not feed_rig:
+            win.controller.output.sink = None     # (the Live output feeds the rig through it)
         rows = []
         for k in range(runs):
             say(f"run {k + 1} of {runs}: {seconds / 2:g} s idle, {seconds:g} s Live ...")
@@ -269,10 +282,10 @@ def run_gui_bench(fps: float = 90.0, seconds: float = 20.0, scale: float = 1.0, 
                             if name.startswith(("gui_stall", "latency_ms_p95", "idle")) and
                             all(r.get(key) is not None for r in rows)}
     res.update(fps=fps, seconds=seconds, scale=scale, runs=runs, pipeline="threads" if threads else "process",
-               gui_frames="15 ms poll" if poll else "woken per frame",
+               gui_frames="15 ms poll" if poll else "woken per frame", rig_fed=feed_rig,
                realtime_watchers=all(r.get("realtime", False) for r in rows) if watch else None,
                projector_window=f"{win.controller.window.screen_name} {win.controller.window.size}",
-               worst_stalls=rows[-1].get("live_worst_stalls"))
+               worst_stalls=rows[-1].get("live_worst_stalls"), child_stages_ms=rows[-1].get("child_stages_ms"))
     return res
 
 
@@ -287,6 +300,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-watch", action="store_true", help="no host-pause watchers")
     ap.add_argument("--poll", action="store_true",
                     help="the GUI polls for frames every 15 ms instead of being woken by each (the version before)")
+    ap.add_argument("--feed-rig", action="store_true",
+                    help="hand every frame to the virtual rig's projector too (the replay does not need it)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     for name in ("fps", "seconds", "scale"):
@@ -297,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
     say = (lambda m: print(m, file=sys.stderr, flush=True))
     try:
         res = run_gui_bench(args.fps, args.seconds, args.scale, args.runs, args.threads, not args.no_watch, say,
-                            poll=args.poll)
+                            poll=args.poll, feed_rig=args.feed_rig)
     except (RuntimeError, TimeoutError) as exc:
         print(f"omnisurface bench --gui: {exc}", file=sys.stderr)
         return 1

@@ -22,6 +22,8 @@ operator's screen, hides it: the screen is given back); B blanks. Both ask, thro
 from __future__ import annotations
 
 import sys
+import time
+from collections import deque
 
 import cv2
 import numpy as np
@@ -87,6 +89,7 @@ class _Canvas(QWidget):
         self.update()
 
     def paintEvent(self, event) -> None:
+        t0 = time.perf_counter()
         p = QPainter(self)
         p.setRenderHint(QPainter.RenderHint.SmoothPixmapTransform, False)
         img = self.image
@@ -103,6 +106,7 @@ class _Canvas(QWidget):
         p.end()
         if self._unpainted:         # (a frame replaced before its paint was never painted)
             self._unpainted = False
+            self._owner.paint_ms.append(1000.0 * (time.perf_counter() - t0))
             cb = self._owner.on_painted
             if cb is not None:
                 cb(self._captured_s)
@@ -154,6 +158,8 @@ class ProjectorWindow(QObject):
         #: called on the GUI thread after each new frame's paint, with its capture time
         #: (``show(..., captured_s=)``; None: not known): the Live page's end-to-end latency
         self.on_painted = None
+        #: how long each new frame's paint took (ms), the last 300
+        self.paint_ms: deque = deque(maxlen=300)
         app = QGuiApplication.instance()
         app.screenRemoved.connect(self._on_screen_removed)
         app.screenAdded.connect(self._on_screen_added)

@@ -12,7 +12,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 def test_checked_in_openapi_is_what_the_service_serves():
     doc = json.loads((REPO / "docs" / "openapi.json").read_text())
-    assert doc == json.loads(json.dumps(openapi())), "regenerate: python -c \"import json; from app.api.schema import openapi; open('docs/openapi.json', 'w').write(json.dumps(openapi(), indent=1, sort_keys=True) + '\\n')\""
+    assert doc == json.loads(json.dumps(openapi())), "regenerate: omnisurface api-schema --out docs/openapi.json"
 
 
 def test_openapi_is_a_valid_openapi_31_document():
