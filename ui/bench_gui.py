@@ -19,7 +19,8 @@ Per run, first ``seconds / 2`` with nothing of ours running (the host's own stal
 ``seconds`` of Live. Printed (medians over the runs; ``max_over_runs``: the worst run's):
 
 * ``input_fps``: frame sets the camera (the replay) delivered per second;
-* ``shown_fps``: new frames painted in the projector window per second;
+* ``shown_fps``: new frames painted in the projector window per second (``blank_fps``: the
+  black frames the fail-closed rule painted instead of frames too old, not counted there);
 * ``latency_ms_median``, ``latency_ms_p95``: from each painted frame's capture time to the
   end of its paint in the projector window (:mod:`app.live.latency`; the display's scan-out
   and the projector's own lag come on top);
@@ -223,7 +224,7 @@ def live_run(win, spin, seconds: float, watch: bool, threads: bool = False, poll
     lat = np.array([1000.0 * (t - c) for t, c in paints if c is not None])
     row = {**idle, **live, "realtime": idle.get("realtime", False) and live.get("realtime", False),
            "input_fps": (src.reads - reads0) / dt if reads0 is not None else None,
-           "shown_fps": len(paints) / dt,
+           "shown_fps": lat.size / dt, "blank_fps": (len(paints) - lat.size) / dt,
            "latency_ms_median": float(np.median(lat)) if lat.size else None,
            "latency_ms_p95": float(np.percentile(lat, 95)) if lat.size else None,
            "pipeline_fps": (page.pipeline.frames - f0) / dt, "views_fps": (page.views_shown - v0) / dt,
@@ -235,7 +236,7 @@ def live_run(win, spin, seconds: float, watch: bool, threads: bool = False, poll
 
 #: bench --gui's JSON keys: the printed name -> the run row's
 KEYS = {"input_fps": "input_fps", "shown_fps": "shown_fps", "latency_ms_median": "latency_ms_median",
-        "latency_ms_p95": "latency_ms_p95", "gui_stall_ms_max": "live_worst_ms",
+        "latency_ms_p95": "latency_ms_p95", "blank_fps": "blank_fps", "gui_stall_ms_max": "live_worst_ms",
         "gui_stall_unexplained_ms": "live_unexplained_ms", "host_pause_ms": "live_host_pause_ms",
         "idle_stall_ms_max": "idle_worst_ms", "pipeline_fps": "pipeline_fps", "views_fps": "views_fps",
         "pipeline_latency_ms": "pipeline_latency_ms", "paint_ms_median": "paint_ms_median"}

@@ -417,6 +417,7 @@ class LivePipeline:
             self.shown_mask = mask if isinstance(mask, np.ndarray) and mask.any() else None
             self.projector.show(out)
             t3 = time.perf_counter()
+            self.shown_captured_s = None      # (a black shown by the fail-closed rule has no capture time)
             if self.e2e.at == "show":
                 self.e2e.record(captured, t3)
         except Exception as exc:

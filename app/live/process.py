@@ -543,6 +543,7 @@ class ProcessPipeline:
         self.shown_mask = stats.get("mask") if stats is not None else None
         try:
             self.projector.show(slots[slot])
+            self.shown_captured_s = None      # (a black shown by the fail-closed rule has no capture time)
             if self.e2e.at == "show":
                 self.e2e.record(captured)
         except Exception as exc:   # that frame is not shown; the next may be

@@ -178,7 +178,7 @@ class Pipeline(Protocol):
         safety: its :class:`SafetyControl` (``stats()["safety"]`` is its ``state()``).
         e2e: its :class:`~app.live.latency.LatencyMeter`, camera frame to projector
             (``stats()["end_to_end"]``); shown_captured_s: the capture time of the frame
-            being shown (read it from the projector's ``show``); shown_mask: the safety mask
+            being shown (read it from the projector's ``show``; None outside it: a fail-closed black has none); shown_mask: the safety mask
             that cut it (the projector on a grid of the SafetyConfig's ``cell`` px, True = cut;
             None: nothing cut), for a preview to show.
     """
