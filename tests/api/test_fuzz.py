@@ -23,7 +23,8 @@ def test_schemathesis_finds_no_failure(tmp_path):
         cmd = [str(ST), "--config-file", str(HERE / "schemathesis.toml"), "run", url + "/api/v1/openapi.json",
                "--checks", "all", "--exclude-checks", "ignored_auth,object_level_authorization",
                "--max-examples", os.environ.get("OMNI_FUZZ_EXAMPLES", "12"), "--seed", "7", "--workers", "1",
-               "--max-time", os.environ.get("OMNI_FUZZ_SECONDS", "30"), "--request-timeout", "10",
+               # (15 s: ~1400 cases here, the suite's 10-minute budget; OMNI_FUZZ_SECONDS for more)
+               "--max-time", os.environ.get("OMNI_FUZZ_SECONDS", "15"), "--request-timeout", "10",
                "--suppress-health-check", "all"]
         r = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=300)
     finally:
