@@ -36,8 +36,8 @@ reader sends the depth frames), so its threads never hold this process's GIL
 while the GUI thread paints (``pipeline_in_child = False``: on threads of this
 process, :class:`app.live.pipeline.LivePipeline`). Either way its ``show`` lands in
 :class:`LiveOutput`, which hands the frame to the virtual rig's projector at once
-(thread-safe) and keeps a copy, with the warp map that made it. The GUI thread's
-timer puts the newest frame on the projector window. The three views are made
+(thread-safe) and keeps a copy, with the warp map that made it. Each new frame wakes
+the GUI thread (a queued signal), which puts the newest frame on the projector window. The three views are made
 ready on a thread of their own (:class:`app.live.views.ViewFeeder`: shrunk, RGB,
 the depth in false colour, at most :data:`VIEWS_MAX_FPS` a second), so the GUI
 thread only hands finished images to its three image items (one per view, shown
@@ -74,8 +74,10 @@ CONTENT_CHOICES = {"grid": "metric grid (50 mm)", "symbols": "symbols", "image":
 #: symbol colours offered (BGR)
 COLOURS = {"white": (255, 255, 255), "red": (0, 0, 255), "green": (0, 255, 0), "blue": (255, 0, 0),
            "yellow": (0, 255, 255), "cyan": (255, 255, 0)}
-#: the views are updated at most this often (the projector window gets every frame)
-VIEWS_MAX_FPS = 30.0
+#: the views are updated at most this often (the projector window gets every frame): their
+#: CPU is the child pipeline's on 2 cores (10 instead of 30: more frames painted at 90 fps in
+#: alternating runs, docs/gui-responsiveness.md)
+VIEWS_MAX_FPS = 10.0
 #: while no projector frame comes, the figures and the fault line are read this often (s)
 STATS_IDLE_S = 0.2
 
