@@ -255,6 +255,8 @@ class LivePage(QWidget):
         #: projector frames handed to the projector window; updates of the views
         self.frames_shown = 0
         self._stats_at = 0.0          # monotonic: the figures were read last
+        self._rate_ref = None         # (t, frames, dropped, blanks) at the start of the catch-up window
+        self.behind = ""              # "not keeping up with the camera: ..." (empty while it keeps up)
         self.views_shown = 0
 
         run = QHBoxLayout()
@@ -478,6 +480,7 @@ class LivePage(QWidget):
         self._stop_feeder()
         self.controller.resume_preview()
         self.stats.setText("not running (stopped)")   # a running figure no longer true
+        self._rate_ref, self.behind = None, ""
         self.show_safety(None)
         self.stats.setStyleSheet("")
         self.session.set_step("live", StepStatus("todo", "stopped"))
@@ -541,10 +544,37 @@ class LivePage(QWidget):
             fault = s.get("fault")
             err = (f"FAULT: {fault['message']}" if fault else s["last_error"]) or \
                 (self.feeder.last_error if self.feeder is not None else "")
+            behind = self.keeping_up(s, now)
             self.stats.setText(f"{fps} fps, latency {lat} ms{e2e}, {s['frames']} frames shown ({s['dropped']} stale "
-                               f"camera frames skipped); stages (ms): {st}" + (f"; {err}" if err else ""))
-            self.stats.setStyleSheet("color: #c00000; font-weight: bold" if fault or not s["connected"] else "")
+                               f"camera frames skipped); stages (ms): {st}" + (f"; {behind}" if behind else "")
+                               + (f"; {err}" if err else ""))
+            self.stats.setStyleSheet("color: #c00000; font-weight: bold" if fault or not s["connected"] else
+                                     "color: #b05000; font-weight: bold" if behind else "")
             self.show_safety(s.get("safety"))
+
+    def keeping_up(self, s: dict, now: float, window_s: float = 2.0) -> str:
+        """Whether the pipeline keeps up with the camera, from its figures ``s`` over the last
+        ``window_s`` or more: "" if it showed at least 90 % of the camera's frames, else what
+        share it showed and how many went out black for being too late (the fail-closed
+        rule). It never queues frames: a frame not shown in time is skipped."""
+        blanks = int((s.get("safety") or {}).get("blanks") or 0)
+        cur = (now, int(s.get("frames") or 0), int(s.get("dropped") or 0), blanks)
+        ref = self._rate_ref
+        if ref is None or cur[1] < ref[1] or cur[2] < ref[2]:     # (a new pipeline)
+            self._rate_ref = cur
+            return self.behind
+        if now - ref[0] < window_s:
+            return self.behind
+        shown, skipped, black = cur[1] - ref[1], cur[2] - ref[2], max(0, cur[3] - ref[3])
+        self._rate_ref = cur
+        total = shown + skipped
+        if total > 0 and shown < 0.9 * total:
+            self.behind = (f"not keeping up with the camera: {100.0 * shown / total:.0f} % of its frames shown "
+                           f"in the last {now - ref[0]:.0f} s" + (f", {black} black for being too late" if black else "")
+                           + " (stale frames are skipped, never queued)")
+        else:
+            self.behind = ""
+        return self.behind
 
     def show_safety(self, st) -> None:
         """The safety state line: ``masked``, ``blanked: no depth for N ms`` (red), ok; and
