@@ -508,16 +508,18 @@ def test_live_measures_camera_to_projector_window_paint_and_shows_it(qtbot, win)
 def test_the_page_says_when_the_pipeline_does_not_keep_up_with_the_camera(win):
     """Issue 18: from the pipeline's own counters over the last 2 s, the page says what share
     of the camera's frames it showed when that is under 90 %, and how many went out black
-    for being too late; once it keeps up again, nothing."""
+    for being too late; once it keeps up again, nothing. A new pipeline's first 2 s (its
+    warm-up) are not judged."""
     page = win.live_page
 
     def stats(frames, dropped, blanks):
         return {"frames": frames, "dropped": dropped, "safety": {"blanks": blanks}}
 
-    assert page.keeping_up(stats(0, 0, 0), 100.0) == ""
+    assert page.keeping_up(stats(0, 0, 0), 98.0) == ""
+    assert page.keeping_up(stats(10, 30, 0), 100.0) == ""          # the warm-up window (25 %): not judged
     assert page.keeping_up(stats(50, 40, 8), 101.0) == ""          # under 2 s: not judged yet
-    said = page.keeping_up(stats(80, 60, 12), 102.5)                # 80 shown of 140 in 2.5 s
+    said = page.keeping_up(stats(90, 90, 12), 102.5)                # 80 shown of 140 in 2.5 s
     assert said == ("not keeping up with the camera: 57 % of its frames shown in the last 2 s, 12 black for "
                     "being too late (stale frames are skipped, never queued)")
-    assert page.keeping_up(stats(170, 62, 12), 103.0) == said       # (held until the next window)
-    assert page.keeping_up(stats(260, 64, 12), 105.0) == ""         # 180 of 184: keeps up
+    assert page.keeping_up(stats(170, 92, 12), 103.0) == said       # (held until the next window)
+    assert page.keeping_up(stats(270, 94, 12), 105.0) == ""         # 180 of 184: keeps up

@@ -255,7 +255,7 @@ class LivePage(QWidget):
         #: projector frames handed to the projector window; updates of the views
         self.frames_shown = 0
         self._stats_at = 0.0          # monotonic: the figures were read last
-        self._rate_ref = None         # (t, frames, dropped, blanks) at the start of the catch-up window
+        self._rate_ref = None         # (t, frames, dropped, blanks, judged) at the start of the window
         self.behind = ""              # "not keeping up with the camera: ..." (empty while it keeps up)
         self.views_shown = 0
 
@@ -554,19 +554,22 @@ class LivePage(QWidget):
 
     def keeping_up(self, s: dict, now: float, window_s: float = 2.0) -> str:
         """Whether the pipeline keeps up with the camera, from its figures ``s`` over the last
-        ``window_s`` or more: "" if it showed at least 90 % of the camera's frames, else what
+        ``window_s`` or more (the first such window of a pipeline, its warm-up while the child
+        builds its warp, is not judged): "" if it showed at least 90 % of the camera's frames, else what
         share it showed and how many went out black for being too late (the fail-closed
         rule). It never queues frames: a frame not shown in time is skipped."""
         blanks = int((s.get("safety") or {}).get("blanks") or 0)
-        cur = (now, int(s.get("frames") or 0), int(s.get("dropped") or 0), blanks)
+        cur = (now, int(s.get("frames") or 0), int(s.get("dropped") or 0), blanks, True)
         ref = self._rate_ref
-        if ref is None or cur[1] < ref[1] or cur[2] < ref[2]:     # (a new pipeline)
-            self._rate_ref = cur
+        if ref is None or cur[1] < ref[1] or cur[2] < ref[2]:     # (a new pipeline: its first
+            self._rate_ref = cur[:4] + (False,)                   # window is its warm-up, not judged)
             return self.behind
         if now - ref[0] < window_s:
             return self.behind
         shown, skipped, black = cur[1] - ref[1], cur[2] - ref[2], max(0, cur[3] - ref[3])
         self._rate_ref = cur
+        if not ref[4]:
+            return self.behind
         total = shown + skipped
         if total > 0 and shown < 0.9 * total:
             self.behind = (f"not keeping up with the camera: {100.0 * shown / total:.0f} % of its frames shown "
