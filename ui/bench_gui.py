@@ -29,7 +29,9 @@ Per run, first ``seconds / 2`` with nothing of ours running (the host's own stal
   the longest pause of the machine itself inside it (real-time watchers per CPU,
   :class:`app.system.host_pauses.HostPauseWatch`; ``--no-watch``: none), ``host_pause_ms``
   the longest such pause, and ``idle_stall_ms_max`` the worst stall with nothing of ours
-  running: the host's own figure beside ours (docs/gui-responsiveness.md);
+  running: the host's own figure beside ours (docs/gui-responsiveness.md). The watchers
+  themselves cost the pipeline frames on 2 cores (they wake every 0.5 ms at real-time
+  priority): take the rates and latencies from a ``--no-watch`` run;
 * ``pipeline_fps``: frames the pipeline handed to the GUI per second; ``pipeline_latency_ms``:
   its median from the camera read to that hand-over (the part of the latency before the
   GUI); ``paint_ms_median``: the projector window's paint of a frame; ``child_stages_ms``:
