@@ -35,18 +35,24 @@ def svc():
     s.stop()
 
 
-def test_an_oversized_polygon_is_refused_by_its_bound_without_the_schema_walk():
+def test_an_oversized_polygon_is_refused_by_its_bound_without_the_schema_walk(monkeypatch):
+    import app.api.schema as schema
+
     body = polygon_body(1_400_000)
     assert len(body) > 1_390_000
-    with pytest.raises(RequestError):
-        parse_json(body, "Symbol")        # warm-up (imports, caches) is not what is timed
+
+    class Walked:
+        def iter_errors(self, value):
+            raise AssertionError("the schema walk ran on an oversized body (1700 ms here)")
+
+    # the bound refuses it before the schema's validator looks at it (a timed bound here
+    # failed under the suite's load: 297 ms against 250; it measured 25-125 ms, printed below)
+    monkeypatch.setitem(schema._VALIDATORS, "Symbol", Walked())
     t0 = time.perf_counter()
     with pytest.raises(RequestError) as e:
         validate("Symbol", parse_json(body, "Symbol"))
-    ms = 1000 * (time.perf_counter() - t0)
+    print(f"refused in {1000 * (time.perf_counter() - t0):.0f} ms")
     assert str(e.value) == f"points_mm: more than {LIMITS['polygon_points']} items" and e.value.where == "points_mm"
-    # measured 25-125 ms on a loaded 2-core machine (1700 ms with the full schema walk)
-    assert ms < 250, ms
 
 
 def test_values_hidden_under_an_unknown_key_are_still_counted():
