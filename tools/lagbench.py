@@ -41,12 +41,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import sys
 import time
 
-from ui.bench_gui import PacedReplay, probed  # (one home: the bench --gui command's)
+# (one home: the bench --gui command's)
+from ui.bench_gui import PacedReplay, open_window, probed, to_live, use_two_screens
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -65,48 +65,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="--live: replay the rig's frames at this rate (a sensor's, e.g. 30 or 90)")
     args = ap.parse_args(argv)
     import tempfile
-    import types
 
-    if "QT_QPA_PLATFORM" not in os.environ:
-        from tools.screenshots import SCREENS
-
-        cfg = os.path.join(tempfile.mkdtemp(), "screens.json")
-        with open(cfg, "w") as f:
-            json.dump(SCREENS, f)
-        os.environ["QT_QPA_PLATFORM"] = f"offscreen:configfile={cfg}"
-
-    from PySide6.QtCore import QSettings
     from PySide6.QtWidgets import QApplication
 
-    from ui.app import build_window
-
+    use_two_screens()
     app = QApplication(sys.argv[:1])
-
-    def spin(seconds: float, cond=None) -> None:
-        """The app's own event loop for ``seconds``, or until ``cond()``."""
-        from PySide6.QtCore import QEventLoop, QTimer
-
-        if cond is None:
-            loop = QEventLoop()
-            QTimer.singleShot(int(seconds * 1000), loop.quit)
-            loop.exec()
-            return
-        while not cond():
-            app.processEvents()
-            time.sleep(0.001)
-
-    screens = app.screens()
-    opts = types.SimpleNamespace(rig="sim", surface="wavy", projector_screen=screens[-1].name() if len(screens) > 1
-                                 else None, calib=None, live=False, sim_scale=args.scale)
-    settings = QSettings(os.path.join(tempfile.mkdtemp(), "s.ini"), QSettings.Format.IniFormat)
-    win = build_window(opts, app, settings)
-    win.show()
-    page = win.devices_page
-    page.connect_device()
-    spin(0, lambda: page.preview.frames_shown >= 3)
-    if opts.projector_screen is not None:
-        win.controller.open_projector()
-        spin(0.5)
+    win, spin = open_window(app, args.scale, tempfile.mkdtemp())
     watch = not args.no_watch
     if args.fps:
         if not args.live:
@@ -158,19 +122,7 @@ def _preview_run(win, spin, seconds: float, watch: bool) -> dict:
 
 
 def _live_run(win, spin, seconds: float, watch: bool, threads: bool = False) -> dict:
-    s = win.session
-    if s.calibration is None:
-        from app.sim import VirtualRig
-        from app.surface.area import detect_projection_area
-        from app.session import mark_steps_from_calibration
-
-        twin = win.controller.device.rig
-        ref = VirtualRig(twin.surface, twin.config)
-        cal = ref.truth.calibration()
-        detect_projection_area(ref.camera, ref.projector, cal)
-        s.set_calibration(cal, dirty=False)
-        mark_steps_from_calibration(s, cal, "the rig's truth")
-        s.set_current_step("live")
+    to_live(win)
     page = win.live_page
     page.pipeline_in_child = not threads
     win.controller.pause_preview()  # nothing runs: the host's own noise

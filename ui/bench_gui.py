@@ -264,7 +264,7 @@ def run_gui_bench(fps: float = 90.0, seconds: float = 20.0, scale: float = 1.0, 
         if not win.controller.window.is_open():
             raise RuntimeError("no projector window: it needs a second screen (offscreen: leave QT_QPA_PLATFORM unset)")
         win.controller.pause_preview()
-        say(f"reading {6} frame sets to replay at {fps:g} fps ...")
+        say(f"reading 6 frame sets to replay at {fps:g} fps ...")
         win.controller.device.source = PacedReplay(win.controller.device.source, fps)
         if not feed_rig:
             win.controller.output.sink = None     # (the Live output feeds the rig through it)

@@ -327,8 +327,7 @@ class LivePage(QWidget):
         #: False: no wake-ups, the timer polls every 15 ms (the version before; bench --gui --poll)
         self.wake_on_frame = True
         self.frame_ready.connect(self.pull_frames, Qt.ConnectionType.QueuedConnection)
-        self.timer = QTimer(self)
-        self.timer.setInterval(40)
+        self.timer = QTimer(self)        # (its interval is set at each start)
         self.timer.timeout.connect(self.pull_frames)
         self._unsubscribe = session.subscribe(self._model_changed)
         self._content_mode = "grid"
